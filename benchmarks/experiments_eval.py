@@ -3,10 +3,11 @@
     python benchmarks/experiments_eval.py RUN [DATA]
 
 `report.evaluation.freerun_metrics` solves the closed-loop speed by Picard sweeps, each a batched
-`run_graph` call (nnodely's torch module, float32). The variant swaps `run_graph` inside
-`phvehicle.models.freerun` for the fused evaluator of `phvehicle.models.export` (float64: exact to
-~1e-15 against the graph in float64; float32: the graph's own rounding). Prints CPU seconds and the
-largest metric differences (JSON). RUN is a run folder; DATA its drive (default: the embedded drive).
+a_hat evaluation. `phvehicle fit` uses the fused evaluator of `phvehicle.models.export` in float64
+(exact to ~1e-15 against the graph in float64); this compares it with nnodely's graph (`run_graph`,
+float32, what the evaluation used before) and with the fused evaluator in float32. Prints CPU
+seconds and the largest metric differences (JSON). RUN is a run folder; DATA its drive (default:
+the embedded drive).
 """
 
 from __future__ import annotations
@@ -37,22 +38,21 @@ def main() -> None:
     vm = run.model
     ends = protocol_ends(prep, max(vm.windows.values()), TrainConfig().min_speed_mps)
     stretch = ev.longest_run(ends.val_all)
-    original = freerun.run_graph
+    original = ev._fast_predict
 
-    def timed(label: str) -> tuple[dict, float]:
-        t = time.process_time()
-        metrics, _ = ev.freerun_metrics(vm, prep, stretch)
-        return metrics, time.process_time() - t
+    def timed(predict) -> tuple[dict, float]:
+        ev._fast_predict = lambda _vm: predict  # noqa: E731
+        try:
+            t = time.process_time()
+            metrics, _ = ev.freerun_metrics(vm, prep, stretch)
+            return metrics, time.process_time() - t
+        finally:
+            ev._fast_predict = original
 
     out: dict = {"stretch_samples": int(len(stretch))}
-    base, out["graph_cpu_s"] = timed("graph")
+    base, out["graph_cpu_s"] = timed(freerun.graph_predict(vm))
     for dtype, name in ((torch.float64, "fused_f64"), (torch.float32, "fused_f32")):
-        fused = export.fused_model(vm, dtype)
-        freerun.run_graph = lambda _vm, windows, **kw: fused.predict(windows)  # noqa: E731
-        try:
-            metrics, out[f"{name}_cpu_s"] = timed(name)
-        finally:
-            freerun.run_graph = original
+        metrics, out[f"{name}_cpu_s"] = timed(export.fused_model(vm, dtype).predict_a_hat)
         out[f"{name}_max_metric_difference"] = max(
             abs(metrics[k] - base[k]) for k in base if isinstance(base[k], float) and isinstance(metrics.get(k), float))
     out["metrics_graph"] = base

@@ -3,7 +3,7 @@
     python benchmarks/profile_stage2.py [--epochs 3] [--batch 4096] [--pyinstrument]
 
 Sets up exactly what `pipeline.fit` does before epoch selection (prepare, stage 1 by bounded least
-squares, the vehicle graph with the stage-1 backbone, the fit/monitor datasets), then runs
+squares, the vehicle graph with the stage-1 backbone, z_k and a_FIR of the fit/monitor windows), then runs
 `stage2.train_residual` for a few epochs under the profiler. Prints one JSON object (last line):
 time per epoch and the functions with the largest own time, plus grouped totals (forward,
 backward, optimizer, data handling). The harness calls `run()` in a worker.
@@ -44,7 +44,8 @@ def setup(data: str | None = None, batch: int | None = None) -> tuple[Any, Any, 
     from phvehicle.models.vehicle import build_vehicle
     from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
-    from phvehicle.training.nnfit import load_runs
+    from phvehicle.models.features import FeatureMap
+    from phvehicle.training import stage2
 
     spec, cfg = load_spec(None), TrainConfig()
     if batch:
@@ -56,10 +57,11 @@ def setup(data: str | None = None, batch: int | None = None) -> tuple[Any, Any, 
     values, _ = pipeline._stage1(spec, prep, ends.fit, cfg, template, None)
     values, _ = clamp_parameters(values, template.params)
     vm = build_vehicle(spec, prep.scales, values, seed=cfg.seed)
-    hist = max(vm.windows.values())
-    fit_names = load_runs(vm.modely, prep.series(), ends.fit, hist, "fit_")
-    mon_names = load_runs(vm.modely, prep.series(), ends.monitor, hist, "mon_")
-    return vm, cfg, fit_names, mon_names
+    z = FeatureMap(spec, prep.scales)
+    series = prep.series()
+    fit_set = stage2.residual_set(vm, z(series, ends.fit), series, ends.fit)
+    mon_set = stage2.residual_set(vm, z(series, ends.monitor), series, ends.monitor)
+    return vm, cfg, fit_set, mon_set
 
 
 def run(epochs: int = 3, batch: int | None = None, data: str | None = None, top: int = 25) -> dict[str, Any]:
@@ -69,7 +71,7 @@ def run(epochs: int = 3, batch: int | None = None, data: str | None = None, top:
 
     torch.set_num_threads(int(os.environ.get("PHVEHICLE_THREADS", "1")))
     vm, cfg, fit_names, mon_names = setup(data, batch)
-    n_fit = sum(vm.modely._num_of_samples[n] for n in fit_names) if hasattr(vm.modely, "_num_of_samples") else None
+    n_fit = len(fit_names.z)
     t0 = time.perf_counter()
     stage2.train_residual(vm, fit_names, mon_names, 1, cfg, "warmup")  # first-epoch setup costs apart
     warm = time.perf_counter() - t0

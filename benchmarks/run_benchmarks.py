@@ -8,7 +8,7 @@ Measures, one subprocess per measurement, and writes docs/performance.md:
   scaling    the same fit on drives of N times the default length (protocol split scaled along)
   inference  throughput and single-sample latency of every inference path, with parity checks
   profile    one stage-2 epoch under cProfile; stage 1 with and without a BLAS thread limit;
-             the stage-2 speed experiments (benchmarks/experiments_stage2.py)
+             the free-run evaluators (benchmarks/experiments_eval.py)
 
 Raw results go to WORKDIR/results.json (merged across invocations, so sections can be rerun alone
 with --only) and every measurement's output to WORKDIR/logs/. Timings are medians of --repeats runs.
@@ -35,14 +35,17 @@ from common import (REPO, fit_exponent, fmt, loadavg, machine, median, run_worke
                     table, worker_command)
 
 SECTIONS = ("stages", "compare", "scaling", "inference", "profile")
-STAGE_ORDER = ("load", "load_preprocess", "stage1", "epoch_selection", "refit_final", "blackbox", "blackbox_wait",
-               "evaluation", "figures", "export", "total")
+STAGE_ORDER = ("load", "load_preprocess", "stage1", "stage1_refit", "epoch_selection", "final_wait", "final_residual",
+               "blackbox", "blackbox_wait", "evaluation", "figures", "export", "total")
+CORE = ("load_preprocess", "stage1", "stage1_refit", "epoch_selection", "final_wait")  # the main process's identification
 STAGE_LABEL = {
     "load": "load the drive CSV (measured apart)",
     "load_preprocess": "preprocess (bias, grade, splits, windows)",
     "stage1": "stage 1 (bounded LSQ, 0-30 km)",
     "epoch_selection": "epoch selection (stage 2, <= 180 epochs)",
-    "refit_final": "refit stage 1 + final residual (0-36 km)",
+    "stage1_refit": "stage 1 refit (0-36 km) + start of the final residual's process",
+    "final_wait": "waiting for the final residual after the selection",
+    "final_residual": "final residual (0-36 km, parallel process)",
     "blackbox": "black-box baseline (parallel process)",
     "blackbox_wait": "waiting for the black-box process",
     "evaluation": "evaluation on validation",
@@ -215,14 +218,6 @@ class Harness:
             if proc.returncode == 0:
                 out["freerun"] = json.loads(proc.stdout.strip().splitlines()[-1])
                 out["freerun"]["command"] = f"python benchmarks/experiments_eval.py {Path(run).relative_to(REPO) if Path(run).is_relative_to(REPO) else run}"
-        if self.a.experiments:
-            self.say("stage-2 experiments ...")
-            cmd = [sys.executable, str(HERE / "experiments_stage2.py"), "--epochs", "6", "--rounds", "2"]
-            proc = subprocess.run(cmd, cwd=REPO, env=worker_env(), capture_output=True, text=True)
-            (self.work / "logs" / "experiments.log").write_text(proc.stdout + proc.stderr)
-            if proc.returncode == 0:
-                out["experiments"] = json.loads(proc.stdout.strip().splitlines()[-1])
-                out["experiments"]["command"] = "python benchmarks/experiments_stage2.py --epochs 6 --rounds 2"
         self.touched.add("profile")
         self.results["profile"] = out
         self.save()
@@ -246,14 +241,12 @@ def _stage_stats(runs: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 def _core(run: dict[str, Any]) -> float:
     s = run["stages"]
-    return run["load"]["wall_s"] + sum(s[k]["wall_s"] for k in ("load_preprocess", "stage1", "epoch_selection", "refit_final")
-                                       if k in s)
+    return run["load"]["wall_s"] + sum(s[k]["wall_s"] for k in CORE if k in s)
 
 
 def _core_cpu(run: dict[str, Any]) -> float | None:
     s = run["stages"]
-    vals = [run["load"].get("cpu_s")] + [s[k].get("cpu_s") for k in ("load_preprocess", "stage1", "epoch_selection",
-                                                                      "refit_final") if k in s]
+    vals = [run["load"].get("cpu_s")] + [s[k].get("cpu_s") for k in CORE if k in s]
     return None if any(v is None for v in vals) else sum(vals)
 
 
@@ -439,7 +432,7 @@ def render(h: Harness, command: str) -> str:
             core = median(_core(r) for r in runs)
             core_cpu = median(_core_cpu(r) for r in runs)
             sel = median(r["stages"]["epoch_selection"]["cpu_s"] / max(1, r["epochs_run_selection"]) for r in runs)
-            fin = median(r["stages"]["refit_final"]["cpu_s"] / max(1, r["selected_epoch"]) for r in runs)
+            fin = median(r["stages"]["final_residual"]["wall_s"] / max(1, r["selected_epoch"]) for r in runs)
             rss = median(r["peak_rss_mb"] for r in runs)
             child = median(r["children_maxrss_mb"] for r in runs)
             pts.append((float(f), n, tot, cpu, core, core_cpu, sel, rss, child))
@@ -449,7 +442,7 @@ def render(h: Harness, command: str) -> str:
                          when])
         L.append(table(["drive", "samples", "train windows", "total wall s", "identification wall s",
                         "identification CPU s", "epochs sel/final", "CPU s/epoch (selection)",
-                        "CPU s/epoch (final, incl. refit)", "peak RSS MB main", "peak RSS MB black box", "runs",
+                        "wall s/epoch (final, child process)", "peak RSS MB main", "peak RSS MB black box", "runs",
                         "measured"], rows))
         L.append("")
         if len(pts) >= 2:
@@ -596,22 +589,9 @@ def render(h: Harness, command: str) -> str:
                      f"{fr['stretch_samples']} samples, whole stretch + 10 s horizons, Picard sweeps):")
             L.append("")
             L.append(table(["evaluator inside `models.freerun`", "CPU s", "max metric difference"], [
-                ["nnodely graph (`run_graph`, today)", fr["graph_cpu_s"], 0],
-                ["fused float64", fr["fused_f64_cpu_s"], fr["fused_f64_max_metric_difference"]],
+                ["nnodely graph (`run_graph`, before)", fr["graph_cpu_s"], 0],
+                ["fused float64 (`phvehicle fit` now)", fr["fused_f64_cpu_s"], fr["fused_f64_max_metric_difference"]],
                 ["fused float32", fr["fused_f32_cpu_s"], fr["fused_f32_max_metric_difference"]]]))
-            L.append("")
-        ex = pr.get("experiments")
-        if ex:
-            L.append(f"Stage-2 speed experiments (`{ex['command']}`; variants interleaved, median of rounds; losses "
-                     "after the epochs show whether a variant computes the same thing):")
-            L.append("")
-            base = ex["variants"].get("baseline", {}).get("epoch_cpu_s")
-            rows = []
-            for v, d in ex["variants"].items():
-                rows.append([v, d["epoch_wall_s"], d["epoch_cpu_s"], (base / d["epoch_cpu_s"]) if base else None,
-                             d["fit_loss"][-1], d["monitor_loss"][-1]])
-            L.append(table(["variant", "wall s/epoch", "CPU s/epoch", "speed-up (CPU)", "fit loss (last)",
-                            "monitor loss (last)"], rows))
             L.append("")
 
     findings = HERE / "findings.md"
@@ -647,7 +627,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scales", default="1,2,4,8", help="drive length factors for scaling (default 1,2,4,8)")
     p.add_argument("--scaling-repeats", type=int, default=1, help="runs per scaling factor (default 1)")
     p.add_argument("--inference-repeats", type=int, default=7, help="timed loops per inference point (default 7)")
-    p.add_argument("--no-experiments", dest="experiments", action="store_false", help="skip the stage-2 experiments")
     p.add_argument("--fresh", action="store_true", help="ignore an existing results.json")
     p.add_argument("--render-only", action="store_true", help="only rewrite the markdown from results.json")
     p.add_argument("--smoke", action="store_true", help="tiny inputs, 1 repeat: checks that the harness runs")
@@ -655,7 +634,6 @@ def main(argv: list[str] | None = None) -> int:
     if a.smoke:
         a.repeats = 1
         a.scaling_repeats = 1
-        a.experiments = False
     h = Harness(a)
     command = "python benchmarks/run_benchmarks.py" + ("" if argv is None and len(sys.argv) == 1 else
                                                       " " + " ".join(argv if argv is not None else sys.argv[1:]))

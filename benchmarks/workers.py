@@ -124,15 +124,13 @@ def fit_worker(a: dict[str, Any]) -> dict[str, Any]:
     import phvehicle.report.fitrun as fitrun
     import phvehicle.training.pipeline as pipeline
 
-    import phvehicle.training.config as config
-
-    original = config.TrainConfig
+    original = pipeline.fit
     overrides = a.get("config") or {}
-    if overrides:  # the smoke test's short epochs; cmd_fit imports TrainConfig at call time
-        def patched(*args: Any, **kw: Any) -> Any:
-            return dataclasses.replace(original(*args, **kw), **overrides)
+    if overrides:  # the smoke test's short epochs; cmd_fit imports `fit` at call time
+        def patched(drive: Any, spec: Any, cfg: Any, **kw: Any) -> Any:
+            return original(drive, spec, dataclasses.replace(cfg, **overrides), **kw)
 
-        config.TrainConfig = patched  # type: ignore[misc]
+        pipeline.fit = patched  # type: ignore[assignment]
     out = Path(a["out"])
     argv = ["fit"] + ([str(a["data"])] if a.get("data") else []) + ["--out", str(out), "--force", "--quiet",
                                                                     "--stage1", a.get("stage1", "lsq")]
@@ -145,7 +143,7 @@ def fit_worker(a: dict[str, Any]) -> dict[str, Any]:
     finally:  # restored for in-process use (the smoke run)
         for mod in (cli, fitrun, pipeline):
             mod.time = time  # type: ignore[attr-defined]
-        config.TrainConfig = original  # type: ignore[misc]
+        pipeline.fit = original  # type: ignore[assignment]
     if rc != 0:
         raise SystemExit(f"phvehicle fit exited {rc}")
     metrics = json.loads((out / "metrics.json").read_text())

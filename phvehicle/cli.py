@@ -94,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="export a run's model to standalone torch, ONNX or nnodely JSON",
                        description="Export the inference model of a run folder.")
     p.add_argument("run", type=Path, help="run folder written by fit")
-    p.add_argument("--format", choices=["torch", "onnx", "json"], required=True, help="export format")
+    p.add_argument("--format", choices=["torch", "onnx", "json", "fused"], required=True,
+                   help="export format (fused: the folded TorchScript evaluator for MPC and large batches)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     return parser
 
@@ -330,7 +331,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise RunError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
-    writer = {"torch": export.export_torch, "onnx": export.export_onnx, "json": export.save_model_json}[args.format]
+    writer = {"torch": export.export_torch, "onnx": export.export_onnx, "json": export.save_model_json,
+              "fused": export.export_fused}[args.format]
     path = writer(export.inference_model(run.model, workspace=out), out)
     print(path)
     return 0

@@ -20,8 +20,11 @@ from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.export import (
     ExportError,
     call_standalone,
+    export_fused,
     export_onnx,
     export_torch,
+    load_fused,
+    pack_windows,
     inference_model,
     load_model_json,
     load_standalone,
@@ -140,6 +143,7 @@ def exported(vehicle, tmp_path_factory):
             "json": save_model_json(vehicle, out),
             "torch": export_torch(vehicle, out),
             "onnx": export_onnx(vehicle, out),
+            "fused": export_fused(vehicle, out),
         }
     return dict(
         files=files, root=root, out=out, cwd=cwd,
@@ -229,15 +233,42 @@ def test_standalone_runs_where_nnodely_cannot_be_imported(exported, vehicle, win
     assert max_diff(got, reference) < TOL
 
 
+def test_fused_export_runs_without_phvehicle_and_agrees_with_nnodely(exported, vehicle, windows, reference, tmp_path) -> None:
+    """The fused TorchScript file needs only torch; packed as its stored layout says, its outputs are
+    nnodely's graph to float32 rounding, and `a_hat` (one matrix product) agrees with them."""
+    module, layout = load_fused(exported["files"]["fused"])
+    u, gear = pack_windows(layout, windows)
+    assert u.shape == (len(gear), layout["n_u"])
+    np.savez(tmp_path / "u.npz", u=u, gear=gear)
+    script = BLOCK_NNODELY + textwrap.dedent(f"""
+        import numpy as np, torch
+        sys.modules["phvehicle"] = None  # nothing of this package either
+        m = torch.jit.load({str(exported["files"]["fused"])!r}).eval()
+        d = np.load({str(tmp_path / "u.npz")!r})
+        u, g = torch.as_tensor(d["u"], dtype=torch.float32), torch.as_tensor(d["gear"], dtype=torch.float32)
+        with torch.inference_mode():
+            np.save({str(tmp_path / "all.npy")!r}, m(u, g).numpy())
+            np.save({str(tmp_path / "a_hat.npy")!r}, m.a_hat(u, g).numpy())
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    full, a_hat = np.load(tmp_path / "all.npy"), np.load(tmp_path / "a_hat.npy")
+    got = {k: full[:, layout["outputs"].index(k)] for k in layout["present"]}
+    assert set(got) == set(reference)
+    assert max_diff(got, reference) < TOL
+    assert np.max(np.abs(a_hat - reference["a_hat"])) < TOL
+
+
 def test_exports_write_only_into_their_folder(exported) -> None:
     out = exported["out"]
     assert exported["parent_after"] == exported["parent_before"]
-    assert sorted(os.listdir(out)) == ["vehicle.json", "vehicle.onnx", "vehicle.py"]  # no staging leftovers
-    assert exported["root_after"] == {"cwd", "out", "out/vehicle.json", "out/vehicle.onnx", "out/vehicle.py"}
+    assert sorted(os.listdir(out)) == ["vehicle.json", "vehicle.onnx", "vehicle.py", "vehicle_fused.pt"]  # no staging leftovers
+    assert exported["root_after"] == {"cwd", "out", "out/vehicle.json", "out/vehicle.onnx", "out/vehicle.py",
+                                      "out/vehicle_fused.pt"}
     before, after = exported["path_changes"]
     assert after == before  # nnodely's sys.path insertions are undone
     assert not {m for m in exported["new_modules"] if "phvehicle_export" in m or m.startswith("vehicle")}
-    assert {p.name for p in exported["files"].values()} == {"vehicle.json", "vehicle.py", "vehicle.onnx"}
+    assert {p.name for p in exported["files"].values()} == {"vehicle.json", "vehicle.py", "vehicle.onnx", "vehicle_fused.pt"}
 
 
 def test_repeated_exports_in_one_process_are_independent(exported, vehicle, windows, reference, tmp_path,
@@ -290,9 +321,9 @@ def _doc_blocks() -> list[str]:
 
 def test_docs_examples_run_without_nnodely(exported, tmp_path) -> None:
     blocks = _doc_blocks()
-    assert len(blocks) == 3
+    assert len(blocks) == 4
     (tmp_path / "export").mkdir()
-    for key in ("torch", "onnx"):
+    for key in ("torch", "onnx", "fused"):
         src = exported["files"][key]
         (tmp_path / "export" / src.name).write_bytes(src.read_bytes())
     script = BLOCK_NNODELY + "\n".join(blocks) + "\nassert 'nnodely' not in sys.modules\nprint('docs ok')\n"

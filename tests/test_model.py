@@ -226,6 +226,12 @@ def test_free_run_matches_the_sequential_euler_loop_through_a_stop():
     assert np.sum(ref == 0) > 5  # the stop really happened
     np.testing.assert_allclose(fr.v, ref, atol=1e-5)
     assert fr.max_change < 1e-6
+    import torch
+
+    from phvehicle.models.export import fused_model
+
+    fused = free_run(vm, series, ends, 0.05, chunk=70, predict=fused_model(vm, torch.float64).predict_a_hat)
+    np.testing.assert_allclose(fused.v, ref, atol=1e-5)  # the evaluation's fast path: same trajectory
     horizons = free_run(vm, series, ends, 0.05, horizon=50)
     starts = ends[::50]
     np.testing.assert_allclose(horizons.v[::50], series["vel"][starts])  # every horizon restarts measured

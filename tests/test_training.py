@@ -79,28 +79,70 @@ def test_projected_gradient_keeps_constraints_every_step():
     assert np.all(fresh.parameter_values()["wd_g0"] == 0)
 
 
-def test_stage2_trains_only_the_residual(short_drive_dir):
+def _stage2_setup(short_drive_dir):
     from phvehicle.datasets.io import load_drive
     from phvehicle.datasets.preprocessing import prepare
-    from phvehicle.training import stage2
-    from phvehicle.training.pipeline import protocol_ends
+    from phvehicle.training.pipeline import _stage1, protocol_ends
 
     prep = prepare(load_drive(short_drive_dir / "drive.csv"))
     spec = load_spec()
     vm = build_vehicle(spec, prep.scales)
     ends = protocol_ends(prep, max(vm.windows.values()), 1.0)
-    values, _ = __import__("phvehicle.training.pipeline", fromlist=["_stage1"])._stage1(spec, prep, ends.fit, TrainConfig(), vm, None)
+    values, _ = _stage1(spec, prep, ends.fit, TrainConfig(), vm, None)
+    return spec, prep, ends, values
+
+
+def test_stage2_trains_only_the_residual(short_drive_dir):
+    from phvehicle.models.features import FeatureMap
+    from phvehicle.training import stage2
+
+    spec, prep, ends, values = _stage2_setup(short_drive_dir)
     vm = build_vehicle(spec, prep.scales, values)
     before = vm.parameter_values()
     out0 = run_graph(vm, graph_windows(vm, prep.series(), ends.fit))
     assert np.all(out0["a_res"] == 0)  # eq. (45): zero last layer, a_hat = a_FIR
-    names = load_runs(vm.modely, prep.series(), ends.fit, max(vm.windows.values()), "f")
-    hist = stage2.train_residual(vm, names, None, 5, TrainConfig(), "t")
-    after = vm.parameter_values()
-    for name, info in vm.params.items():
-        same = np.array_equal(before[name], after[name])
-        assert same == (info.channel != "residual"), name
-    assert hist.epochs_run == 5
+    zmap = FeatureMap(spec, prep.scales)
+    data = stage2.residual_set(vm, zmap(prep.series(), ends.fit), prep.series(), ends.fit)
+    hist, trained = stage2.train_residual(vm, data, None, 5, TrainConfig(), "t")
+    assert set(trained) == {n for n, i in vm.params.items() if i.channel == "residual"}
+    for name in trained:
+        assert trained[name].shape == before[name].shape
+    assert not np.array_equal(trained["res_W3"], before["res_W3"])
+    assert np.array_equal(vm.parameter_values()["wd_g3"], before["wd_g3"])  # the backbone is untouched
+    assert hist.epochs_run == 5 and min(hist.train["fit"][1:]) < hist.train["fit"][0]
+
+
+def test_frozen_graph_equals_the_full_graph(short_drive_dir):
+    """Stage 2's graph over z_k and a_FIR computes the full vehicle graph's a_res and a_hat, and its
+    losses, at the same parameter values (the first layer stacked); the stacking round-trips."""
+    import torch
+
+    from phvehicle.models.features import FeatureMap, split_first_layer, stack_first_layer
+    from phvehicle.models.frozen import build_frozen
+    from phvehicle.training import stage2
+
+    spec, prep, ends, values = _stage2_setup(short_drive_dir)
+    vm = build_vehicle(spec, prep.scales, values)
+    vals = random_params(vm, 3)
+    vals = {k: v + (0.1 * np.random.default_rng(4).normal(size=v.shape) if k.startswith("res_W1_") else 0) for k, v in vals.items()}
+    vm = build_vehicle(spec, prep.scales, vals)
+    series = prep.series()
+    full = run_graph(vm, graph_windows(vm, series, ends.monitor))
+    assert np.std(full["a_res"]) > 0.01
+    data = stage2.residual_set(vm, FeatureMap(spec, prep.scales)(series, ends.monitor), series, ends.monitor)
+    layout = stage2.first_layer_layout(vm)
+    stacked = stack_first_layer(stage2.residual_values(vm), layout, "res")
+    back = split_first_layer(stacked, layout, "res")
+    assert all(np.array_equal(back[k], v) for k, v in stage2.residual_values(vm).items())
+    fr = build_frozen(spec, vm.scales, stacked, data.z.shape[1], 7)
+    out = run_graph(fr, {k: np.asarray(v, dtype=np.float64).reshape(len(v), 1, -1) for k, v in data.columns().items()})
+    assert np.max(np.abs(out["a_res"] - full["a_res"])) < 2e-6
+    assert np.max(np.abs(out["a_hat"] - full["a_hat"])) < 2e-6
+    s_a = prep.scales["s_a"]
+    fit_full = np.mean(((full["a_hat"] - data.target) / s_a) ** 2)
+    fit_frozen = np.mean(((out["a_hat"] - data.target) / s_a) ** 2)
+    assert abs(fit_full - fit_frozen) < 1e-6 * fit_full
+    del torch
 
 
 def test_end_to_end_fit_on_a_short_drive(fitted_run):
@@ -124,6 +166,7 @@ def test_end_to_end_fit_on_a_short_drive(fitted_run):
     report = (fitted_run / "report.md").read_text()
     assert "measured here" in report and "published" in report and "figures/transient.png" in report
     assert (fitted_run / "export" / "vehicle.py").exists() and (fitted_run / "export" / "vehicle.onnx").exists()
+    assert (fitted_run / "export" / "vehicle_fused.pt").exists()
     assert not any(p.name.startswith(".") for p in fitted_run.parent.iterdir())  # no staging left
 
 
@@ -145,3 +188,24 @@ def test_gradient_stage1_matches_lsq_closely(short_drive_dir):
         assert vals["c0"][0] >= 0 and vals["wb"].min() >= 0
     assert rm["lsq"] <= rm["grad"] + 1e-6  # lsq is the exact optimum of eq. (41)
     assert rm["grad"] < 1.15 * rm["lsq"]
+
+
+def test_parallel_and_sequential_protocols_are_identical(short_drive_dir):
+    """The final residual trained in a child process alongside the selection, stopped at the selected
+    epoch, equals the sequential protocol's (trained for exactly that many epochs) bit for bit."""
+    from dataclasses import replace
+
+    from phvehicle.datasets.io import load_drive
+    from phvehicle.training.pipeline import fit
+
+    drive, spec = load_drive(short_drive_dir / "drive.csv"), load_spec()
+    cfg = replace(TrainConfig(), max_epochs=12, patience=4)
+    par = fit(drive, spec, cfg, blackbox=False, parallel=True)
+    seq = fit(drive, spec, cfg, blackbox=False, parallel=False)
+    assert par.selected_epoch == seq.selected_epoch >= 1
+    assert par.history_final.epochs_run == seq.history_final.epochs_run == seq.selected_epoch
+    assert par.history_final.train == seq.history_final.train
+    assert set(par.values) == set(seq.values)
+    for name in seq.values:
+        assert np.array_equal(par.values[name], seq.values[name]), name
+    assert not np.array_equal(seq.values["res_W3"], np.zeros_like(seq.values["res_W3"]))  # it did train

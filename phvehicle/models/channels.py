@@ -60,11 +60,15 @@ class GraphInputs:
     init: dict[str, Any]  # parameter name -> initial values (nested lists), overrides the defaults
 
 
-def _values(ctx: GraphInputs, name: str, default: np.ndarray) -> list:
+def _init(init: dict[str, Any], name: str, default: np.ndarray) -> list:
     """Initial values of a parameter: a given value (a loaded model) or the builder's default."""
-    if name in ctx.init:
-        return ctx.init[name]
+    if name in init:
+        return init[name]
     return np.asarray(default, dtype=np.float64).tolist()
+
+
+def _values(ctx: GraphInputs, name: str, default: np.ndarray) -> list:
+    return _init(ctx.init, name, default)
 
 
 def gear_centers(spec: ModelSpec) -> list[int]:
@@ -129,27 +133,40 @@ def grade_channel(ctx: GraphInputs) -> Channel:
     return Channel("grade", stream, params, ("alt",), "learned local road-geometry map of alt1..alt21")
 
 
-def residual_features(ctx: GraphInputs) -> dict[str, Any]:
-    """The causal feature streams z_k of eq. (43), never the measured acceleration (section 4)."""
+@dataclass(frozen=True)
+class Feature:
+    """One feature group of z_k: a sample window (the first layer is a Fir over it) or the
+    dimensions of the newest sample (a Linear)."""
+
+    stream: Any
+    rows: int
+    window: bool
+    source: str  # the graph input it reads
+
+
+def residual_features(ctx: GraphInputs) -> dict[str, Feature]:
+    """The causal feature groups of z_k, eq. (43), in spec order; never the measured acceleration (section 4)."""
     spec, n_h, vh = ctx.spec, ctx.spec.n_h, ctx.spec.residual.velocity_history
-    out: dict[str, Any] = {}
+    trq, brk = spec.drive.input, spec.brake.input
+    out: dict[str, Feature] = {}
     for f in spec.residual.features:
         if f == "drive_history" and ctx.drive is not None:
-            out[f] = ctx.drive.sw(n_h) / ctx.scale["trq_scale"]
+            out[f] = Feature(ctx.drive.sw(n_h) / ctx.scale["trq_scale"], n_h, True, trq)
         elif f == "drive_increments" and ctx.drive is not None:
-            out[f] = (ctx.drive.sw([-n_h, 0]) - ctx.drive.sw([-n_h - 1, -1])) / ctx.scale["trq_scale"]
+            inc = ctx.drive.sw([-n_h, 0]) - ctx.drive.sw([-n_h - 1, -1])
+            out[f] = Feature(inc / ctx.scale["trq_scale"], n_h, True, trq)
         elif f == "brake_history" and ctx.brake is not None:
-            out[f] = ctx.brake.sw(n_h) / ctx.scale["brk_scale"]
+            out[f] = Feature(ctx.brake.sw(n_h) / ctx.scale["brk_scale"], n_h, True, brk)
         elif f == "altitude" and ctx.grade is not None:
-            out[f] = ctx.grade.sw(vh) / ctx.scale["grade_scale"]
+            out[f] = Feature(ctx.grade.sw(vh) / ctx.scale["grade_scale"], vh, True, "grade")
         elif f == "altitude" and ctx.alt is not None:
-            out[f] = ctx.alt.last() / ctx.scale["alt_scale"]
+            out[f] = Feature(ctx.alt.last() / ctx.scale["alt_scale"], N_ALT_WINDOW, False, "alt")
         elif f == "velocity_history":
-            out[f] = ctx.vel.sw(vh) / ctx.scale["v_scale"]
+            out[f] = Feature(ctx.vel.sw(vh) / ctx.scale["v_scale"], vh, True, "vel")
         elif f == "velocity":
-            out[f] = ctx.vel.last() / ctx.scale["v_scale"]
+            out[f] = Feature(ctx.vel.last() / ctx.scale["v_scale"], 1, False, "vel")
         elif f == "gear_onehot" and ctx.gear is not None:
-            out[f] = gear_onehot(ctx)
+            out[f] = Feature(gear_onehot(ctx), len(gear_centers(spec)), False, "gear")
     return out
 
 
@@ -158,34 +175,29 @@ def _glorot(rng: np.random.Generator, fan_in: int, fan_out: int, shape: tuple[in
     return rng.uniform(-limit, limit, size=shape)
 
 
-def mlp(ctx: GraphInputs, feats: dict[str, Any], hidden: tuple[int, ...], prefix: str, rng: np.random.Generator,
-        zero_last: bool, owner: str) -> tuple[Any, dict[str, ParamInfo]]:
-    """A tanh MLP over feature streams with Glorot-uniform init; returns its scalar output stream.
+def mlp(feats: dict[str, Feature], hidden: tuple[int, ...], prefix: str, rng: np.random.Generator,
+        zero_last: bool, owner: str, init: dict[str, Any]) -> tuple[Any, dict[str, ParamInfo]]:
+    """A tanh MLP over feature groups with Glorot-uniform init; returns its scalar output stream.
 
     The first layer W z + b over the concatenated features is written as a sum of one Fir/Linear
-    per feature group, which is the same affine map without a concatenation block.
+    per feature group (`{prefix}_W1_{group}`, rows in z order), which is the same affine map
+    without a concatenation block. Drawing the groups' initial rows one after another equals one
+    draw of the whole W, so any grouping of the same z starts from the same network.
     """
-    spec = ctx.spec.residual
-    windows = {"drive_history": ctx.spec.n_h, "drive_increments": ctx.spec.n_h, "brake_history": ctx.spec.n_h,
-               "velocity_history": spec.velocity_history}
-    if ctx.grade is not None:
-        windows["altitude"] = spec.velocity_history
-    dims = {"velocity": 1, "gear_onehot": len(gear_centers(ctx.spec)), "altitude": N_ALT_WINDOW}
-    fan_in = sum(windows.get(f, dims.get(f, 1)) for f in feats)
+    fan_in = sum(f.rows for f in feats.values())
     h0 = hidden[0]
     params: dict[str, ParamInfo] = {}
     layer = None
-    for f, stream in feats.items():
+    for f, feat in feats.items():
         name = f"{prefix}_W1_{f}"
-        rows = windows.get(f, dims.get(f, 1))
-        init = _values(ctx, name, _glorot(rng, fan_in, h0, (rows, h0)))
-        if f in windows:
-            piece = nn.Fir(W=nn.Parameter(name, sw=rows, values=init))(stream)
+        values = _init(init, name, _glorot(rng, fan_in, h0, (feat.rows, h0)))
+        if feat.window:
+            piece = nn.Fir(W=nn.Parameter(name, sw=feat.rows, values=values))(feat.stream)
         else:
-            piece = nn.Linear(W=nn.Parameter(name, dimensions=(rows, h0), values=init), b=False)(stream)
-        params[name] = ParamInfo((rows, h0), SIGNED, owner)
+            piece = nn.Linear(W=nn.Parameter(name, dimensions=(feat.rows, h0), values=values), b=False)(feat.stream)
+        params[name] = ParamInfo((feat.rows, h0), SIGNED, owner)
         layer = piece if layer is None else layer + piece
-    b1 = nn.Parameter(f"{prefix}_b1", dimensions=h0, values=_values(ctx, f"{prefix}_b1", np.zeros(h0)))
+    b1 = nn.Parameter(f"{prefix}_b1", dimensions=h0, values=_init(init, f"{prefix}_b1", np.zeros(h0)))
     params[f"{prefix}_b1"] = ParamInfo((h0,), SIGNED, owner)
     out = nn.Tanh(layer + b1)
     sizes = [*hidden, 1]
@@ -193,8 +205,8 @@ def mlp(ctx: GraphInputs, feats: dict[str, Any], hidden: tuple[int, ...], prefix
         n_in, n_out, last = sizes[i - 1], sizes[i], i == len(sizes) - 1
         w_name, b_name = f"{prefix}_W{i + 1}", f"{prefix}_b{i + 1}"
         w0 = np.zeros((n_in, n_out)) if last and zero_last else _glorot(rng, n_in, n_out, (n_in, n_out))
-        w = nn.Parameter(w_name, dimensions=(n_in, n_out), values=_values(ctx, w_name, w0))
-        b = nn.Parameter(b_name, dimensions=n_out, values=_values(ctx, b_name, np.zeros(n_out)))
+        w = nn.Parameter(w_name, dimensions=(n_in, n_out), values=_init(init, w_name, w0))
+        b = nn.Parameter(b_name, dimensions=n_out, values=_init(init, b_name, np.zeros(n_out)))
         params[w_name] = ParamInfo((n_in, n_out), SIGNED, owner)
         params[b_name] = ParamInfo((n_out,), SIGNED, owner)
         out = nn.Linear(W=w, b=b)(out)
@@ -203,14 +215,15 @@ def mlp(ctx: GraphInputs, feats: dict[str, Any], hidden: tuple[int, ...], prefix
     return out, params
 
 
+def bounded(spec: ModelSpec, f: Any) -> Any:
+    """Delta a_res = B tanh(f), eq. (43)."""
+    return nn.Constant("res_bound", values=[spec.residual.bound_mps2]) * nn.Tanh(f)
+
+
 def residual_channel(ctx: GraphInputs, seed: int) -> Channel:
     """Delta a_res = B tanh(f(z_k)), eq. (43); f is a tanh MLP whose last layer starts at zero (eq. 45)."""
-    spec = ctx.spec.residual
-    f, params = mlp(ctx, residual_features(ctx), spec.hidden, "res", np.random.default_rng(seed),
-                    zero_last=True, owner="residual")
-    stream = nn.Constant("res_bound", values=[spec.bound_mps2]) * nn.Tanh(f)
-    used = {"drive_history": ctx.spec.drive.input, "drive_increments": ctx.spec.drive.input,
-            "brake_history": ctx.spec.brake.input, "altitude": "grade" if ctx.grade is not None else "alt",
-            "velocity_history": "vel", "velocity": "vel", "gear_onehot": "gear"}
-    inputs = tuple(dict.fromkeys(used[f] for f in residual_features(ctx)))
-    return Channel("residual", stream, params, inputs, "bounded residual B tanh(MLP)")
+    feats = residual_features(ctx)
+    f, params = mlp(feats, ctx.spec.residual.hidden, "res", np.random.default_rng(seed),
+                    zero_last=True, owner="residual", init=ctx.init)
+    inputs = tuple(dict.fromkeys(feat.source for feat in feats.values()))
+    return Channel("residual", bounded(ctx.spec, f), params, inputs, "bounded residual B tanh(MLP)")

@@ -504,9 +504,12 @@ class FusedVehicle(torch.nn.Module):
     """
 
     def __init__(self, plan: FusedPlan, dtype: torch.dtype = torch.float32) -> None:
+        from phvehicle.models.vehicle import balance_signs, momentum_balance
+
         super().__init__()
         self.plan = plan
         t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype)  # noqa: E731
+        t64 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=torch.float64)  # noqa: E731
         h0 = plan.h0
         self.h0 = h0
         self.n_c = int(plan.centers.size)
@@ -516,8 +519,7 @@ class FusedVehicle(torch.nn.Module):
         mids = [c[i] + abs(c[i + 1] - c[i]) / 2 for i in range(c.size - 1)]
         self.register_buffer("mids", torch.as_tensor(np.asarray(mids, dtype=np.float64), dtype=dtype))
         self.register_buffer("A_res", t(k * plan.A[:, :h0]))
-        t64 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=torch.float64)  # noqa: E731
-        self.register_buffer("A_bb", t64(plan.A[:, h0:]))  # the backbone stays float64 (exact, cheap)
+        self.register_buffer("A_bb", t64(plan.A[:, h0:]))  # `forward` keeps the backbone in float64 (exact, cheap)
         self.register_buffer("G1b", t(k * (plan.G1 + plan.b1[None, :])) if h0 else t(np.zeros((self.n_c, 1))))
         ws, bs = [], []
         prev = 2.0 if self.sig else 1.0  # the previous layer's output is 2 s - 1
@@ -549,26 +551,48 @@ class FusedVehicle(torch.nn.Module):
         self.c = [float(plan.road.get(p, 0.0)) for p in (0, 1, 2)]
         self.has_road = bool(plan.road)
         self.dtype_ = dtype
-        # the a_hat-only path: one linear column per gear for the whole backbone (drive of that gear,
-        # brake, grade, c1 v~), its constant (c0, grade bias) in a per-gear bias table, c2 v~^2 apart
-        n_c = self.n_c
-        lin = np.zeros((plan.n_u, n_c))
-        const = -float(plan.road.get(0, 0.0)) + (plan.grade_bias if plan.col_grade is not None else 0.0)
-        if plan.col_drive is not None:
-            lin += plan.A[:, plan.col_drive]
-        if plan.col_brake is not None:
-            lin -= plan.A[:, [plan.col_brake]]
-        if plan.col_grade is not None:
-            lin += plan.A[:, [plan.col_grade]]
+        # the channels enter eq. (18) with the signs `momentum_balance` gives them (read off it, not restated)
+        sign = balance_signs()
+        self.s_grade, self.s_drive, self.s_road, self.s_brake, self.s_res = (
+            sign["grade"], sign["drive"], sign["road"], sign["brake"], sign["residual"])
+        # the a_hat-only path: eq. (18) is linear in u for a given gear except for c2 v~^2, so the
+        # backbone folds into one column per gear, A_lin (drive of that gear, brake, grade, c1 v~),
+        # a constant (c0, grade bias) and c2 v~^2; momentum_balance itself combines the columns
+        n_c, n_u = self.n_c, plan.n_u
+        e_v = np.zeros((n_u, 1))
         if plan.road and plan.v_index is not None:
-            lin[plan.v_index, :] -= plan.road.get(1, 0.0) / plan.v_scale
+            e_v[plan.v_index, 0] = plan.road.get(1, 0.0) / plan.v_scale
+        lin = momentum_balance(
+            grade=plan.A[:, [plan.col_grade]] if plan.col_grade is not None else None,
+            drive=plan.A[:, plan.col_drive] if plan.col_drive is not None else None,
+            road=e_v if plan.road else None,
+            brake=plan.A[:, [plan.col_brake]] if plan.col_brake is not None else None,
+        )
+        lin = np.zeros((n_u, n_c)) + (0.0 if lin is None else lin)
+        const = momentum_balance(grade=plan.grade_bias if plan.col_grade is not None else None,
+                                 road=plan.road.get(0, 0.0) if plan.road else None)
+        const = 0.0 if const is None else float(const)
+        c2 = momentum_balance(road=plan.road.get(2, 0.0) / plan.v_scale ** 2) if plan.road else 0.0
+        self.c2s = float(c2)  # a_hat gets + c2s v^2
+        # float32: one matrix [A_res | A_lin] for residual and backbone; float64 keeps them apart
+        self.one_matmul = dtype == torch.float32 and h0 > 0
         self.register_buffer("A_lin", t64(lin))
+        self.register_buffer("A_all", t(np.concatenate([k * plan.A[:, :h0], lin], axis=1)))
         self.register_buffer("lin_bias", t64(np.full(n_c, const)))
-        self.c2s = float(plan.road.get(2, 0.0)) / (self.v_scale * self.v_scale) if plan.road else 0.0
+        self.register_buffer("lin_bias32", t(np.full(n_c, const)))
         # numpy copies for `step`
         self._np = dict(mids=np.asarray(mids, dtype=np.float64), A=np.concatenate([plan.A[:, :h0], lin], axis=1),
                         G1b=plan.G1 + plan.b1[None, :] if h0 else None, layers=plan.layers, const=const,
                         c2s=self.c2s)
+
+    def _mlp(self, z: torch.Tensor) -> torch.Tensor:
+        """Delta a_res = B tanh(f) from the first layer's pre-activation z [B, h0]."""
+        z = torch.sigmoid(z) if self.sig else torch.tanh(z)
+        for i, (w, b) in enumerate(zip(self.Ws, self.bs)):
+            z = torch.addmm(b, z, w)
+            if i < self.n_layers - 1:
+                z = torch.sigmoid(z) if self.sig else torch.tanh(z)
+        return self.bound * torch.tanh(z[:, 0])
 
     def forward(self, u: torch.Tensor, gear: torch.Tensor) -> torch.Tensor:
         B = u.shape[0]
@@ -577,13 +601,7 @@ class FusedVehicle(torch.nn.Module):
         y = u64 @ self.A_bb
         zero = torch.zeros(B, dtype=torch.float64, device=u.device)
         if self.has_res:
-            z = torch.addmm(self.G1b[idx], u, self.A_res)
-            z = torch.sigmoid(z) if self.sig else torch.tanh(z)
-            for i, (w, b) in enumerate(zip(self.Ws, self.bs)):
-                z = torch.addmm(b, z, w)
-                if i < self.n_layers - 1:
-                    z = torch.sigmoid(z) if self.sig else torch.tanh(z)
-            a_res = self.bound * torch.tanh(z[:, 0]).to(torch.float64)
+            a_res = self._mlp(torch.addmm(self.G1b[idx], u, self.A_res)).to(torch.float64)
         else:
             a_res = zero
         if self.d0 >= 0:
@@ -597,52 +615,44 @@ class FusedVehicle(torch.nn.Module):
             a_road = self.c[0] + self.c[1] * v + self.c[2] * (v * v)
         else:
             a_road = zero
-        a_fir = a_grade + a_drive - a_road - a_brake
-        return torch.stack([a_fir + a_res, a_fir, a_drive, a_road, a_brake, a_grade, a_res], dim=1)
+        a_fir = self.s_grade * a_grade + self.s_drive * a_drive + self.s_road * a_road + self.s_brake * a_brake
+        return torch.stack([a_fir + self.s_res * a_res, a_fir, a_drive, a_road, a_brake, a_grade, a_res], dim=1)
 
     @torch.jit.export
     def a_hat(self, u: torch.Tensor, gear: torch.Tensor) -> torch.Tensor:
-        """a_hat only [B], float64 (the MPC / simulation path: fewer ops than `forward`)."""
+        """a_hat only [B] (the MPC / simulation path: fewer ops than `forward`); float64 output.
+
+        In float32 one matrix product gives the residual's first layer and every gear's backbone."""
         B = u.shape[0]
         idx = torch.bucketize(gear.reshape(B), self.mids, right=True)
+        if self.one_matmul:
+            y = u @ self.A_all
+            a = (y[:, self.h0:] + self.lin_bias32).gather(1, idx.reshape(B, 1))[:, 0]
+            if self.vi >= 0:
+                v = u[:, self.vi]
+                a = a + self.c2s * (v * v)
+            return (a + self.s_res * self._mlp(y[:, :self.h0] + self.G1b[idx])).to(torch.float64)
         u64 = u.to(torch.float64)
         a = torch.addmm(self.lin_bias, u64, self.A_lin).gather(1, idx.reshape(B, 1))[:, 0]
         if self.vi >= 0:
             v = u64[:, self.vi]
-            a = a - self.c2s * (v * v)
+            a = a + self.c2s * (v * v)
         if self.has_res:
-            z = torch.addmm(self.G1b[idx], u, self.A_res)
-            z = torch.sigmoid(z) if self.sig else torch.tanh(z)
-            for i, (w, b) in enumerate(zip(self.Ws, self.bs)):
-                z = torch.addmm(b, z, w)
-                if i < self.n_layers - 1:
-                    z = torch.sigmoid(z) if self.sig else torch.tanh(z)
-            a = a + self.bound * torch.tanh(z[:, 0]).to(torch.float64)
+            a = a + self.s_res * self._mlp(torch.addmm(self.G1b[idx], u, self.A_res)).to(torch.float64)
         return a
 
     # ---- array helpers ---------------------------------------------------------------------------
 
     def pack(self, windows: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """u [N, n_u] and the newest gear [N] from windows {name: [N, samples, dim]} (extra names ignored)."""
-        plan = self.plan
-        parts = []
-        for name, samples, dim in plan.inputs:
-            if name not in windows:
-                raise ExportError(f"fused evaluator: missing input '{name}'")
-            x = np.asarray(windows[name])
-            if x.ndim != 3 or x.shape[1:] != (samples, dim):
-                raise ExportError(f"fused evaluator: input '{name}' expected [batch, {samples}, {dim}] "
-                                  f"but got {list(x.shape)}")
-            parts.append(x.reshape(x.shape[0], samples * dim))
-        u = np.concatenate(parts, axis=1)
-        if plan.gear_input is not None:
-            if plan.gear_input not in windows:
-                raise ExportError(f"fused evaluator: missing input '{plan.gear_input}'")
-            g = np.asarray(windows[plan.gear_input])
-            gear = g.reshape(g.shape[0], -1)[:, -1]
-        else:
-            gear = np.zeros(u.shape[0])
-        return u, gear
+        return pack_windows(self.layout(), windows)
+
+    def layout(self) -> dict[str, Any]:
+        """How `forward` / `a_hat` read their inputs and name their outputs (stored with `export_fused`)."""
+        p = self.plan
+        return {"inputs": [{"name": n, "samples": k, "dim": d, "offset": p.offsets[n]} for n, k, d in p.inputs],
+                "n_u": p.n_u, "gear_input": p.gear_input, "outputs": list(FUSED_OUTPUTS), "present": list(p.outputs),
+                "dtype": str(self.dtype_).replace("torch.", "")}
 
     def run(self, u: torch.Tensor, gear: torch.Tensor) -> torch.Tensor:
         """`forward` through the TorchScript-compiled copy when there is one."""
@@ -666,6 +676,16 @@ class FusedVehicle(torch.nn.Module):
         out = np.concatenate(chunks)
         return {k: out[:, FUSED_OUTPUTS.index(k)].copy() for k in self.plan.outputs}
 
+    def predict_a_hat(self, windows: Mapping[str, np.ndarray], batch: int = BATCH) -> np.ndarray:
+        """a_hat per window (float64 array), by the `a_hat` path."""
+        u, gear = self.pack(windows)
+        out = []
+        with torch.inference_mode():
+            for lo in range(0, max(len(u), 1), batch):
+                out.append(self.run_a_hat(torch.as_tensor(u[lo:lo + batch], dtype=self.dtype_),
+                                          torch.as_tensor(gear[lo:lo + batch], dtype=self.dtype_)).double().numpy())
+        return np.concatenate(out)
+
     def step(self, windows: Mapping[str, np.ndarray]) -> float:
         """a_hat of one sample in float64 numpy (each window [1, samples, dim] or [samples, dim])."""
         p, q = self.plan, self._np
@@ -676,15 +696,71 @@ class FusedVehicle(torch.nn.Module):
         h0 = p.h0
         a = float(y[h0 + idx]) + q["const"]
         if self.vi >= 0:
-            a -= q["c2s"] * u[self.vi] * u[self.vi]
+            a += q["c2s"] * u[self.vi] * u[self.vi]
         if h0:
             z = np.tanh(y[:h0] + q["G1b"][idx])
             layers = q["layers"]
             for w, b in layers[:-1]:
                 z = np.tanh(z @ w + b)
             w, b = layers[-1]
-            a += p.bound * math.tanh(float(z @ w[:, 0]) + float(b[0]))
+            a += self.s_res * p.bound * math.tanh(float(z @ w[:, 0]) + float(b[0]))
         return a
+
+
+def pack_windows(layout: Mapping[str, Any], windows: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The fused evaluator's inputs: u [N, n_u] (every window but the gear's, flattened as
+    window[sample, dim], in `layout` order) and the newest gear sample [N]. Needs only numpy."""
+    parts = []
+    for entry in layout["inputs"]:
+        name, samples, dim = entry["name"], int(entry["samples"]), int(entry["dim"])
+        if name not in windows:
+            raise ExportError(f"fused evaluator: missing input '{name}'")
+        x = np.asarray(windows[name])
+        if x.ndim != 3 or x.shape[1:] != (samples, dim):
+            raise ExportError(f"fused evaluator: input '{name}' expected [batch, {samples}, {dim}] "
+                              f"but got {list(x.shape)}")
+        parts.append(x.reshape(x.shape[0], samples * dim))
+    u = np.concatenate(parts, axis=1)
+    gear_input = layout.get("gear_input")
+    if gear_input is None:
+        return u, np.zeros(u.shape[0])
+    if gear_input not in windows:
+        raise ExportError(f"fused evaluator: missing input '{gear_input}'")
+    g = np.asarray(windows[gear_input])
+    return u, g.reshape(g.shape[0], -1)[:, -1]
+
+
+FUSED_LAYOUT = "layout.json"  # the extra file of a fused export that holds `FusedVehicle.layout()`
+
+
+def export_fused(vm: VehicleModel, folder: Path, name: str = "vehicle") -> Path:
+    """The fused evaluator (float32 residual, TorchScript) -> folder/name_fused.pt, which needs only torch.
+
+    `m = torch.jit.load(path)`; `m.a_hat(u, gear)` -> a_hat [B] (float64) and `m(u, gear)` -> [B, 7]
+    (`FUSED_OUTPUTS`), with u and gear float32 as `pack_windows` builds them from the layout stored
+    in the file (`load_fused` returns both).
+    """
+    import json
+
+    fused = fused_model(vm, torch.float32)
+    if fused._scripted is None:  # type: ignore[attr-defined]
+        raise ExportError("fused evaluator: TorchScript compilation failed")
+    with _staging(folder, f"{name}_fused") as (stage, uid):
+        path = stage / f"{uid}.pt"
+        torch.jit.save(fused._scripted, str(path), _extra_files={FUSED_LAYOUT: json.dumps(fused.layout())})  # type: ignore[attr-defined]
+        return _publish(path, Path(folder) / f"{name}_fused.pt")
+
+
+def load_fused(path: Path) -> tuple[torch.jit.ScriptModule, dict[str, Any]]:
+    """A fused export and its input layout (for `pack_windows`)."""
+    import json
+
+    extra = {FUSED_LAYOUT: ""}
+    try:
+        module = torch.jit.load(str(path), _extra_files=extra)
+    except (OSError, RuntimeError) as exc:
+        raise ExportError(f"{path}: cannot load the fused evaluator ({_one_line(exc)})") from None
+    return module.eval(), json.loads(extra[FUSED_LAYOUT])
 
 
 def fused_model(vm: VehicleModel, dtype: torch.dtype = torch.float32, script: bool = True) -> FusedVehicle:

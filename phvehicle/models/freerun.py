@@ -10,7 +10,7 @@ horizons, each restarted from the measured speed) run in one batch.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -20,6 +20,12 @@ from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.vehicle import VehicleModel
 
 SPEED = "vel"
+Predict = Callable[[Mapping[str, np.ndarray]], np.ndarray]  # windows -> a_hat per window
+
+
+def graph_predict(vm: VehicleModel) -> Predict:
+    """a_hat of windows by the nnodely graph itself."""
+    return lambda windows: run_graph(vm, windows)["a_hat"]
 
 
 @dataclass(frozen=True)
@@ -39,7 +45,7 @@ def _blocks(ends: np.ndarray, length: int) -> list[np.ndarray]:
     return out
 
 
-def _simulate_blocks(vm: VehicleModel, series: Mapping[str, np.ndarray], blocks: list[np.ndarray],
+def _simulate_blocks(vm: VehicleModel, predict: Predict, series: Mapping[str, np.ndarray], blocks: list[np.ndarray],
                      v0: np.ndarray, hist: np.ndarray, dt: float, tol: float, max_sweeps: int) -> tuple[np.ndarray, int, float]:
     """Solve equal-length blocks together. v0: (B,) initial speeds; hist: (B, w-1) speeds before them.
 
@@ -55,7 +61,7 @@ def _simulate_blocks(vm: VehicleModel, series: Mapping[str, np.ndarray], blocks:
     while sweeps < min(max_sweeps, length + 1):
         full = np.concatenate([hist, v], axis=1)  # (B, w - 1 + L)
         exo[SPEED] = sliding_window_view(full, w, axis=1).reshape(n_b * length, w, 1)
-        a = run_graph(vm, exo)["a_hat"].reshape(n_b, length)
+        a = predict(exo).reshape(n_b, length)
         new = np.empty_like(v)
         new[:, 0] = v0
         for i in range(1, length):  # the clamp acts per step, as in the sequential recursion
@@ -69,12 +75,15 @@ def _simulate_blocks(vm: VehicleModel, series: Mapping[str, np.ndarray], blocks:
 
 
 def free_run(vm: VehicleModel, series: Mapping[str, np.ndarray], ends: np.ndarray, dt: float, *,
-             horizon: int | None = None, chunk: int = 400, tol: float = 1e-6, max_sweeps: int = 400) -> FreeRun:
+             horizon: int | None = None, chunk: int = 400, tol: float = 1e-6, max_sweeps: int = 400,
+             predict: Predict | None = None) -> FreeRun:
     """Closed-loop speed over `ends` (contiguous runs), from the measured initial speed.
 
     With `horizon`, the speed restarts from the measured value every `horizon` samples (all horizons
     in one batch); without it, one trajectory per contiguous run, solved in sequential chunks.
+    `predict` evaluates a_hat (default: the graph; the fused evaluator is the same model, faster).
     """
+    predict = predict or graph_predict(vm)
     v_meas = np.asarray(series[SPEED], dtype=np.float64)
     w = vm.windows[SPEED]
     out = np.empty(len(ends))
@@ -88,7 +97,7 @@ def free_run(vm: VehicleModel, series: Mapping[str, np.ndarray], ends: np.ndarra
         for group in by_len.values():
             starts = np.array([b[0] for b in group])
             hist = np.stack([v_meas[s - w + 1:s] for s in starts]) if w > 1 else np.zeros((len(group), 0))
-            v, sweeps, change = _simulate_blocks(vm, series, group, v_meas[starts], hist, dt, tol, max_sweeps)
+            v, sweeps, change = _simulate_blocks(vm, predict, series, group, v_meas[starts], hist, dt, tol, max_sweeps)
             for b, row in zip(group, v):
                 out[[pos[int(k)] for k in b]] = row
             worst, most = max(worst, change), max(most, sweeps)
@@ -100,10 +109,10 @@ def free_run(vm: VehicleModel, series: Mapping[str, np.ndarray], ends: np.ndarra
             block = run[i:i + chunk]
             s = int(block[0])
             hist = sim[s - w + 1:s][None, :] if w > 1 else np.zeros((1, 0))
-            v, sweeps, change = _simulate_blocks(vm, series, [block], np.array([sim[s]]), hist, dt, tol, max_sweeps)
+            v, sweeps, change = _simulate_blocks(vm, predict, series, [block], np.array([sim[s]]), hist, dt, tol, max_sweeps)
             sim[block] = v[0]
             if block[-1] + 1 < sim.size:  # the state after the block's last step starts the next block
-                a_last = run_graph(vm, {**graph_windows(vm, {**series, SPEED: sim}, block[-1:])})["a_hat"][0]
+                a_last = predict(graph_windows(vm, {**series, SPEED: sim}, block[-1:]))[0]
                 sim[block[-1] + 1] = max(sim[block[-1]] + dt * a_last, 0.0)
             worst, most = max(worst, change), max(most, sweeps)
         out[[pos[int(k)] for k in run]] = sim[run]

@@ -21,13 +21,19 @@ OUTPUTS = {"drive": "a_drive", "road": "a_road", "brake": "a_brake", "grade": "a
 SCALE_NAMES = ("v_scale", "trq_scale", "brk_scale", "grade_scale", "alt_scale", "s_a")
 
 
-def momentum_balance(grade: Any, drive: Any, road: Any, brake: Any, residual: Any = None) -> Any:
+def momentum_balance(grade: Any = None, drive: Any = None, road: Any = None, brake: Any = None,
+                     residual: Any = None, *, backbone: Any = None) -> Any:
     """Eq. (18): a_hat = (-M g h'(s) + F_drive - F_road - F_brake + F_res) / M.
 
     Every argument is already a force divided by M (see `channels`); a disabled channel is None.
-    With `residual=None` this is the structured backbone of eq. (21)/(38).
+    With `residual=None` this is the structured backbone a_FIR of eq. (21)/(38). Stage 2 passes a
+    frozen, already evaluated backbone as `backbone` (= a_FIR) instead of its four channels, which
+    is eq. (43): a_hat = a_FIR + Delta a_res. The arguments may be nnodely streams, tensors, arrays
+    or numbers: the exported evaluators fold their linear parts through this same function.
     """
-    signed_terms = [(+1, grade), (+1, drive), (-1, road), (-1, brake), (+1, residual)]
+    if backbone is not None and any(t is not None for t in (grade, drive, road, brake)):
+        raise ValueError("momentum_balance: give the backbone channels or a precomputed backbone, not both")
+    signed_terms = [(+1, grade), (+1, drive), (-1, road), (-1, brake), (+1, backbone), (+1, residual)]
     total = None
     for sign, term in signed_terms:
         if term is None:
@@ -37,6 +43,11 @@ def momentum_balance(grade: Any, drive: Any, road: Any, brake: Any, residual: An
         else:
             total = total + term if sign > 0 else total - term
     return total
+
+
+def balance_signs(channels: tuple[str, ...] = ("grade", "drive", "road", "brake", "residual")) -> dict[str, float]:
+    """The sign with which each channel enters eq. (18), read off `momentum_balance` itself."""
+    return {c: float(momentum_balance(**{c: 1.0})) for c in channels}
 
 
 @dataclass
@@ -134,11 +145,16 @@ def build_vehicle(
         s_a = scale["s_a"]
         m.addMinimize("fit_fir", a_fir, target, "mse")
         if "residual" in built:
-            m.addMinimize("fit", a_hat / s_a, target / s_a, "mse")
-            res = built["residual"].stream / s_a
-            m.addMinimize("pen", res, 0.0 * res, "mse")
+            add_residual_losses(m, a_hat, built["residual"].stream, s_a, target)
     m.neuralizeModel(spec.vehicle.sample_time_s)
     return VehicleModel(spec, dict(scales), m, built, nn_input_windows(m), with_losses)
+
+
+def add_residual_losses(m: Any, a_hat: Any, residual: Any, s_a: Any, target: Any) -> None:
+    """Eq. (46): 'fit' = mean(((a_hat - a_bar) / s_a)^2) and 'pen' = mean((Delta a_res / s_a)^2)."""
+    m.addMinimize("fit", a_hat / s_a, target / s_a, "mse")
+    res = residual / s_a
+    m.addMinimize("pen", res, 0.0 * res, "mse")
 
 
 def _res_uses(spec: ModelSpec, feature_prefix: str) -> bool:

@@ -96,8 +96,9 @@ def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> tuple
     if "vel" not in vm.windows:  # no channel reads the speed: the free run is the open-loop integral
         return {"horizon_s": HORIZON_S, "vel_rmse_horizon_mps": None, "vel_rmse_whole_mps": None,
                 "vel_final_error_whole_mps": None, "note": "the model does not read the speed"}, v.copy()
-    whole = free_run(vm, series, ends, dt)
-    horizon = free_run(vm, series, ends, dt, horizon=int(round(HORIZON_S / dt)))
+    predict = _fast_predict(vm)
+    whole = free_run(vm, series, ends, dt, predict=predict)
+    horizon = free_run(vm, series, ends, dt, horizon=int(round(HORIZON_S / dt)), predict=predict)
     return {
         "horizon_s": HORIZON_S,
         "vel_rmse_horizon_mps": rmse(horizon.v, v),
@@ -106,6 +107,19 @@ def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> tuple
         "picard_sweeps_max": max(whole.sweeps, horizon.sweeps),
         "picard_max_change_mps": max(whole.max_change, horizon.max_change),
     }, whole.v
+
+
+def _fast_predict(vm: VehicleModel) -> Any:
+    """a_hat by the fused evaluator in float64 (the same model, exact and ~10x cheaper per call than
+    the graph), or by the graph when the fused folding does not cover the spec."""
+    import torch
+
+    from phvehicle.models.export import ExportError, fused_model
+
+    try:
+        return fused_model(vm, torch.float64).predict_a_hat
+    except ExportError:
+        return None
 
 
 def unfitted_gears(prep: Prepared, ends: np.ndarray, fitted: Mapping[int, int], min_windows: int) -> dict[str, Any]:

@@ -85,9 +85,13 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     export.save_model_json(infer, paths.model)
     export.export_torch(infer, paths.export)
     export.export_onnx(infer, paths.export)
+    try:
+        export.export_fused(infer, paths.export)
+    except export.ExportError as exc:  # a residual feature the folding does not cover: the other exports stand
+        warnings.append(f"fused evaluator not exported: {exc}")
     write_text(paths.spec, spec_text)
     t_export = time.perf_counter() - t0
-    say(f"exported nnodely JSON, standalone torch and ONNX in {t_export:.1f} s")
+    say(f"exported nnodely JSON, standalone torch, ONNX and the fused evaluator in {t_export:.1f} s")
 
     t0 = time.perf_counter()
     figures = _figures(result, paths, out_all, a_bb_all, v_free)

@@ -29,6 +29,13 @@ def load_runs(modely: Any, series: Mapping[str, np.ndarray], ends: np.ndarray, h
     return names
 
 
+def load_table(modely: Any, name: str, columns: Mapping[str, np.ndarray]) -> list[str]:
+    """Load one set of windows given per window (every input of the graph has a one-sample window:
+    a value or one row of z per window) as the nnodely dataset `name`."""
+    modely.loadData(name, {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()})
+    return [name]
+
+
 class _ProgressVisualizer(nn.visualizer.EmptyVisualizer):
     """Forwards nnodely's per-epoch callback to a progress function."""
 
@@ -58,15 +65,18 @@ class History:
 def train(modely: Any, *, models: str, train_names: Sequence[str], val_names: Sequence[str] | None,
           epochs: int, gains: Mapping[str, float], optimizer: Any, lr: float, weight_decay: float,
           batch: int, watch: str, stage: str, patience: int | None = None,
-          progress: Progress | None = None, select_model: Callable | None = None) -> History:
+          progress: Progress | None = None, select_model: Callable | None = None,
+          after_epoch: Callable[[int], bool] | None = None) -> History:
     """One `trainModel` call; with `patience`, stop when the monitor loss of `watch` has not improved
-    for that many epochs."""
+    for that many epochs. `after_epoch(epochs_done)` runs after every epoch; True stops the training."""
     vis = _ProgressVisualizer(stage, watch, progress)
     old = modely.visualizer
     modely.visualizer = vis
     vis.setModely(modely)
 
     def stop(train_losses, val_losses, params):
+        if after_epoch is not None and after_epoch(len(train_losses[watch])):
+            return True
         series = val_losses.get(watch) if val_losses else None
         if not patience or not series:
             return False

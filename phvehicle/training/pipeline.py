@@ -3,7 +3,8 @@
 1. Bias b* and normalisation from the official training segment (0-36 km) only.
 2. Stage 1 on 0-30 km; stage 2 on 0-30 km monitored on 30-36 km, at most 180 epochs, patience 80;
    the epoch with the lowest monitor loss is selected.
-3. Stage 1 refitted on 0-36 km; a newly initialised residual trained for the selected epochs on 0-36 km.
+3. Stage 1 refitted on 0-36 km; a newly initialised residual trained for the selected epochs on 0-36 km
+   (it starts alongside step 2 and learns the selected count when step 2 ends).
 4. Evaluation on the validation segment, untouched until here.
 """
 
@@ -18,13 +19,15 @@ import numpy as np
 from phvehicle.datasets.preprocessing import Prepared, prepare
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
+from phvehicle.models.features import FeatureMap
 from phvehicle.models.postprocess import clamp_parameters
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
 from phvehicle.training import checks, stage1, stage2
-from phvehicle.training.baselines import BlackboxResult, ParallelBlackbox, run_blackbox
+from phvehicle.training.baselines import BlackboxResult, blackbox_job, run_blackbox
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_runs
+from phvehicle.training.parallel import ChildJob
 from phvehicle.training.regressors import backbone_regressors
 
 Log = Callable[[str], None]
@@ -131,22 +134,26 @@ def fit(drive: Drive, spec: ModelSpec, cfg: TrainConfig, *, log: Log | None = No
         progress: Progress | None = None, blackbox: bool = True, parallel: bool = True) -> FitResult:
     """Identify `drive` with the two-stage protocol of section 4.
 
-    With `blackbox`, the unstructured baseline is trained on the same windows; with `parallel` it runs
-    in a second process alongside the protocol (it shares nothing with it but the prepared data).
+    With `blackbox`, the unstructured baseline is trained on the same windows. With `parallel`, the
+    baseline and the final residual run in child processes alongside the epoch selection; the final
+    residual learns its epoch count when the selection ends (`stage2.train_residual`), so the result
+    is the same as the sequential protocol's (tested).
     """
     say = log or (lambda msg: None)
     s = _setup(drive, spec, cfg)
     say(f"preprocessed {drive.n} samples, {s.prep.splits.total_km:.1f} km; b* = {s.prep.bias.b_star:.5f} m/s^2; "
         f"windows fit/monitor/train/val = {len(s.ends.fit)}/{len(s.ends.monitor)}/{len(s.ends.train)}/{len(s.ends.val)}")
-    worker = ParallelBlackbox(spec, s.prep, s.ends, cfg, threads=_threads()) if blackbox and parallel else None
+    jobs: list[ChildJob] = []
     try:
-        result = _identify(spec, cfg, s, say, progress)
+        if blackbox and parallel:
+            jobs.append(ChildJob("blackbox", blackbox_job, (spec, s.prep, s.ends, cfg), threads=_threads()))
+        result = _identify(spec, cfg, s, say, progress, jobs if parallel else None)
         result.warnings.extend(checks.fit_result_warnings(result))
         if blackbox:
             t0 = time.perf_counter()
-            if worker is not None:
+            if parallel:
                 say("waiting for the black-box baseline (training in a parallel process)")
-                result.blackbox = worker.result()
+                result.blackbox = jobs[0].result()
             else:
                 result.blackbox = run_blackbox(spec, s.prep, s.ends, cfg, progress)
             result.timings["blackbox"] = result.blackbox.seconds
@@ -154,8 +161,8 @@ def fit(drive: Drive, spec: ModelSpec, cfg: TrainConfig, *, log: Log | None = No
             say(f"black-box baseline trained in {result.blackbox.seconds:.1f} s "
                 f"({result.blackbox.history.epochs_run} epochs)")
     finally:
-        if worker is not None:
-            worker.close()
+        for job in jobs:
+            job.close()
     return result
 
 
@@ -165,8 +172,10 @@ def _threads() -> int:
     return torch.get_num_threads()
 
 
-def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: Progress | None) -> FitResult:
-    """Steps 2-3: epoch selection on 0-30/30-36 km, then the refit and final residual on 0-36 km."""
+def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: Progress | None,
+              jobs: list[ChildJob] | None) -> FitResult:
+    """Steps 2-3: stage 1 on 0-30 km and, refitted, on 0-36 km; epoch selection on 0-30/30-36 km; the
+    final residual on 0-36 km (in a child process alongside the selection when `jobs` is a list)."""
     prep, ends, series, t = s.prep, s.ends, s.series, s.timings
     t0 = time.perf_counter()
     values_fit, s1_select = _stage1(spec, prep, ends.fit, cfg, s.template, progress)
@@ -175,12 +184,28 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     say(f"stage 1 ({cfg.stage1}) on 0-{prep.splits.fit_end_km:.1f} km done in {t['stage1']:.2f} s")
 
     t0 = time.perf_counter()
-    if spec.residual.enabled:
-        vm = build_vehicle(spec, prep.scales, values_fit, seed=cfg.seed)
-        hist = max(vm.windows.values())
-        fit_names = load_runs(vm.modely, series, ends.fit, hist, "fit_")
-        mon_names = load_runs(vm.modely, series, ends.monitor, hist, "mon_")
-        h_select = stage2.train_residual(vm, fit_names, mon_names, cfg.max_epochs, cfg, "select", progress)
+    values_train, s1_final = _stage1(spec, prep, ends.train, cfg, s.template, progress)
+    values_train, clamp_backbone = clamp_parameters(values_train, s.template.params)
+    vm = build_vehicle(spec, prep.scales, values_train, seed=cfg.seed)
+    values = vm.parameter_values()
+    z = FeatureMap(spec, prep.scales) if spec.residual.enabled else None
+    final_job = None
+    if z is not None:
+        train_set = stage2.residual_set(vm, z(series, ends.train), series, ends.train)
+        if jobs is not None:
+            final_job = ChildJob("final-residual", stage2.final_residual_job,
+                                 ((spec, prep.scales, values, cfg.seed), train_set, cfg.max_epochs, cfg), threads=_threads())
+            jobs.append(final_job)
+            say("final residual (0-36 km) training in a parallel process until the epoch selection ends")
+    t["stage1_refit"] = time.perf_counter() - t0
+    say(f"stage 1 refitted on 0-{prep.splits.train_end_km:.1f} km in {t['stage1_refit']:.2f} s")
+
+    t0 = time.perf_counter()
+    if z is not None:
+        vm_fit = build_vehicle(spec, prep.scales, values_fit, seed=cfg.seed)
+        fit_set = stage2.residual_set(vm_fit, z(series, ends.fit), series, ends.fit)
+        mon_set = stage2.residual_set(vm_fit, z(series, ends.monitor), series, ends.monitor)
+        h_select, _ = stage2.train_residual(vm_fit, fit_set, mon_set, cfg.max_epochs, cfg, "select", progress)
         selected = stage2.select_epoch(h_select)
     else:
         h_select, selected = History(), 0
@@ -188,17 +213,20 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     say(f"selected epoch {selected} of {h_select.epochs_run} in {t['epoch_selection']:.1f} s")
 
     t0 = time.perf_counter()
-    values_train, s1_final = _stage1(spec, prep, ends.train, cfg, s.template, progress)
-    values_train, clamp_backbone = clamp_parameters(values_train, s.template.params)
-    vm = build_vehicle(spec, prep.scales, values_train, seed=cfg.seed)
     h_final = History()
-    if spec.residual.enabled and selected > 0:
+    if final_job is not None:
+        final_job.post("selected", selected)
+        h_final, trained, t["final_residual"] = final_job.result()
+        values.update(trained)
+    elif z is not None:
         say(f"final residual: a newly initialised network trained for the selected {selected} epochs on 0-36 km")
-        names = load_runs(vm.modely, series, ends.train, max(vm.windows.values()), "train_")
-        h_final = stage2.train_residual(vm, names, None, selected, cfg, "final", progress)
-    values, clamp_final = clamp_parameters(vm.parameter_values(), vm.params)
+        h_final, trained = stage2.train_residual(vm, train_set, None, selected, cfg, "final", progress)
+        values.update(trained)
+    values, clamp_final = clamp_parameters(values, vm.params)
     vm = build_vehicle(spec, prep.scales, values, seed=cfg.seed)
-    t["refit_final"] = time.perf_counter() - t0
-    say(f"refit on 0-{prep.splits.train_end_km:.1f} km and final residual ({selected} epochs) in {t['refit_final']:.1f} s")
+    t["final_wait"] = time.perf_counter() - t0
+    t.setdefault("final_residual", t["final_wait"])
+    say(f"final residual ({selected} epochs on 0-{prep.splits.train_end_km:.1f} km) ready {t['final_wait']:.1f} s "
+        "after the selection")
     return FitResult(spec, cfg, prep, ends, vm, values, selected, s1_select, s1_final, h_select, h_final,
                      max(clamp_backbone, clamp_final), None, t, s.warnings, s.gears)
