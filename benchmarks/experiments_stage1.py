@@ -1,16 +1,16 @@
-"""Stage-1 experiment: `stage1.solve_lsq` against the same bounded ridge LSQ by one R-only QR, and by a
-blocked R-only QR that never holds the whole regressor matrix.
+"""Stage-1 experiment: the formulation `stage1.solve_lsq` used before (a reduced QR of the whole
+stacked system) against one R-only QR and the blocked R-only QR that `phvehicle fit` uses now
+(`stage1.solve_lsq_blocks`), which never holds the whole regressor matrix.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/experiments_stage1.py
 
-`solve_lsq` forms the stacked system [Phi/sqrt(N); sqrt(lambda) I] (N + p rows), takes a *reduced* QR
-(which builds the N x p factor Q) and, for the condition numbers, a second QR of Phi. The
-alternative takes one R-only QR of [Phi/sqrt(N) | y/sqrt(N)]: its last column is Q^T y, so the ridge
-rows are stacked on the p x p factor (a (2p) x p QR) and the condition number of Phi comes from the
-same R. The blocked variant builds the regressors for 8192 windows at a time and folds each block
-into R (R <- qr([R; block])), so memory stays O(block x p) instead of several N x p copies. Same
-minimiser, same condition numbers; prints CPU seconds, peak traced memory (tracemalloc sees numpy's
-allocations) and the differences (JSON).
+Before: the stacked system [Phi/sqrt(N); sqrt(lambda) I] (N + p rows), a *reduced* QR (which builds
+the N x p factor Q) and, for the condition numbers, a second QR of Phi. One R-only QR of
+[Phi/sqrt(N) | y/sqrt(N)] instead gives Q^T y as its last column, so the ridge rows are stacked on
+the p x p factor (a (2p) x p QR) and the condition number of Phi comes from the same R. The blocked
+variant builds the regressors for 8192 windows at a time and folds each block into R
+(R <- qr([R; block])), so memory stays O(block x p). Same minimiser, same condition numbers; prints
+CPU seconds, peak traced memory (tracemalloc sees numpy's allocations) and the differences (JSON).
 """
 
 from __future__ import annotations
@@ -43,10 +43,20 @@ def main() -> None:
 
     del reg
 
-    def reference():
+    def reference():  # the formulation before: reduced QR of the whole stacked system
         reg = backbone_regressors(spec, prep.scales, series, ends.fit)
-        res = stage1.solve_lsq(reg, target, infos, cfg.lambda_fir, series["gear"][ends.fit], spec.drive.gears)
-        return reg.pack(res.values), res.cond, res.cond_ridge, reg.blocks
+        n, p = reg.phi.shape
+        s = 1.0 / np.sqrt(n)
+        a = np.vstack([reg.phi * s, np.sqrt(cfg.lambda_fir) * np.eye(p)])
+        q, r = np.linalg.qr(a, mode="reduced")
+        lo, hi = np.full(p, -np.inf), np.full(p, np.inf)
+        for name, sl in reg.blocks.items():
+            lo[sl], hi[sl] = infos[name].bounds()
+        res = lsq_linear(r, q.T @ np.concatenate([(target - reg.fixed) * s, np.zeros(p)]), bounds=(lo, hi),
+                         method="bvls")
+        sv = np.linalg.svd(np.linalg.qr(reg.phi * s, mode="r"), compute_uv=False)
+        svr = np.linalg.svd(r, compute_uv=False)
+        return res.x, float(sv[0] / sv[-1]), float(svr[0] / svr[-1]), reg.blocks
 
     def finish(r_phi, qty, blocks):
         p = r_phi.shape[0]
@@ -65,18 +75,11 @@ def main() -> None:
         r_aug = np.linalg.qr(np.hstack([reg.phi * s, ((target - reg.fixed) * s)[:, None]]), mode="r")
         return finish(r_aug[:p, :p], r_aug[:p, p], reg.blocks)
 
-    def blocked(size=8192):
-        n = len(ends.fit)
-        s = 1.0 / np.sqrt(n)
-        r_aug, blocks = None, None
-        for lo in range(0, n, size):
-            e = ends.fit[lo:lo + size]
-            reg = backbone_regressors(spec, prep.scales, series, e)
-            block = np.hstack([reg.phi * s, ((prep.acc_bar[e] - reg.fixed) * s)[:, None]])
-            r_aug = np.linalg.qr(block if r_aug is None else np.vstack([r_aug, block]), mode="r")
-            blocks = reg.blocks
-        p = r_aug.shape[1] - 1
-        return finish(r_aug[:p, :p], r_aug[:p, p], blocks)
+    def blocked():  # what phvehicle fit runs now
+        build = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
+        res = stage1.solve_lsq_blocks(build, ends.fit, target, infos, cfg.lambda_fir)
+        reg = build(ends.fit[:10])
+        return reg.pack(res.values), res.cond, res.cond_ridge, reg.blocks
 
     out = {"fit_windows": int(len(ends.fit))}
     results = {}

@@ -37,6 +37,7 @@ from common import (REPO, fit_exponent, fmt, loadavg, machine, median, run_worke
 SECTIONS = ("stages", "compare", "scaling", "inference", "profile")
 STAGE_ORDER = ("load", "load_preprocess", "stage1", "stage1_refit", "epoch_selection", "final_wait", "final_residual",
                "blackbox", "blackbox_wait", "evaluation", "figures", "export", "total")
+CHILDREN = 2  # child processes of `phvehicle fit` that run at the same time (black box, final residual)
 CORE = ("load_preprocess", "stage1", "stage1_refit", "epoch_selection", "final_wait")  # the main process's identification
 STAGE_LABEL = {
     "load": "load the drive CSV (measured apart)",
@@ -153,12 +154,18 @@ class Harness:
         grad = [] if self.smoke else [
             self.worker("fit", self.fit_args(data, f"fit-gradient-{i}", "gradient"), f"fit-gradient-{i}", rep=i)
             for i in range(n)]
+        nobb = []
+        for i in range(n):
+            args = self.fit_args(data, f"fit-no-blackbox-{i}")
+            args["no_blackbox"] = True
+            nobb.append(self.worker("fit", args, f"fit-no-blackbox-{i}", rep=i))
         est_args: dict[str, Any] = {"data": data}
         if self.smoke:
             est_args["epochs"] = 2
         est = [self.worker("established", dict(est_args), f"established-{i}", rep=i) for i in range(n)]
         self.touched.add("compare")
-        self.results["compare"] = {"gradient": grad, "established": est, "at": time.strftime("%Y-%m-%d %H:%M")}
+        self.results["compare"] = {"gradient": grad, "no_blackbox": nobb, "established": est,
+                                   "at": time.strftime("%Y-%m-%d %H:%M")}
         self.save()
 
     def scaling(self) -> None:
@@ -317,7 +324,8 @@ def render(h: Harness, command: str) -> str:
         L.append("")
         bb = [r["children_maxrss_mb"] for r in runs]
         L.append(f"Whole process: peak RSS {fmt(median(r['peak_rss_mb'] for r in runs))} MB (main), "
-                 f"{fmt(median(bb))} MB (black-box child process, trained alongside); process wall incl. imports "
+                 f"{fmt(median(bb))} MB (the largest child process: black box or final residual, trained alongside); "
+                 "process wall incl. imports "
                  f"{fmt(median(r['process']['wall_s'] for r in runs))} s, CPU of main + children "
                  f"{fmt(median(r['process']['cpu_s'] for r in runs))} s.")
         L.append("")
@@ -329,9 +337,10 @@ def render(h: Harness, command: str) -> str:
         L.append(f"Reproduce one run: `{runs[0]['command']}` (or `phvehicle fit --out DIR` for the plain CLI).")
         L.append("")
         total = stats.get("total", {}).get("wall")
-        targets.append(["end-to-end `phvehicle fit` (default drive) <= 60 s", f"{fmt(total)} s wall "
-                        f"({fmt(stats.get('total', {}).get('cpu'))} CPU s in the main process)",
-                        _met(total is not None and total <= 60)])
+        proc = median(r["process"]["wall_s"] for r in runs)
+        targets.append(["end-to-end `phvehicle fit` (default drive) <= 60 s", f"{fmt(proc)} s process wall incl. "
+                        f"imports ({fmt(total)} s inside the command; {fmt(median(r['process']['cpu_s'] for r in runs))} "
+                        "CPU s in all processes)", _met(proc is not None and proc <= 60)])
         s1 = stats.get("stage1", {}).get("wall")
         targets.append(["stage 1 <= 5 s", f"{fmt(s1)} s wall ({fmt(stats.get('stage1', {}).get('cpu'))} CPU s)",
                         _met(s1 is not None and s1 <= 5)])
@@ -363,6 +372,12 @@ def render(h: Harness, command: str) -> str:
         if "blackbox" in ours[0]["rmse_val"]:
             rows.append(["ours: same run, black-box MLP baseline", median(r["rmse_val"]["blackbox"] for r in ours),
                          "-", "-", "-", "-", len(ours)])
+        nobb = cp.get("no_blackbox", [])
+        if nobb:
+            rows.append(["ours: `phvehicle fit --no-blackbox` (the identification without the comparison baseline)",
+                         median(r["rmse_val"]["proposed"] for r in nobb), median(r["stages"]["total"]["wall_s"] for r in nobb),
+                         median(_core(r) for r in nobb), median(r["process"]["cpu_s"] for r in nobb),
+                         median(_core_cpu(r) for r in nobb), len(nobb)])
         if grad:
             rows.append(["ours: `phvehicle fit --stage1 gradient`", median(r["rmse_val"]["proposed"] for r in grad),
                          median(r["stages"]["total"]["wall_s"] for r in grad), median(_core(r) for r in grad),
@@ -393,6 +408,9 @@ def render(h: Harness, command: str) -> str:
             L.append(table(["ratio ours / established", "value"], [
                 ["wall time, totals", ratio_tot], ["wall time, identification only", ratio_core],
                 ["CPU time, process", o_cpu / e_cpu if e_cpu else None],
+                *([["wall time, totals, `--no-blackbox`", median(r["stages"]["total"]["wall_s"] for r in nobb) / e_tot],
+                   ["wall time, identification only, `--no-blackbox`", median(_core(r) for r in nobb) / e_train]]
+                  if nobb and e_tot and e_train else []),
                 ["validation RMSE (last epoch)", ratio_rmse],
                 ["validation RMSE (vs its optimistic best epoch)",
                  o_rmse / median(r["rmse_val_best_epoch"] for r in est)],
@@ -402,10 +420,13 @@ def render(h: Harness, command: str) -> str:
                      f"({est[0]['windows']['train']} windows at batch 128). Reproduce: `{est[0]['command']}`"
                      + (f"; gradient: `{grad[0]['command']}`" if grad else "") + ".")
             L.append("")
+            nb_tot = median(r["stages"]["total"]["wall_s"] for r in nobb) / e_tot if nobb and e_tot else None
+            nb_core = median(_core(r) for r in nobb) / e_train if nobb and e_train else None
             targets.append([">= 5x less wall time than the established nnodely training",
-                            f"ours/theirs = {fmt(ratio_tot)} (totals), {fmt(ratio_core)} (identification only)",
-                            _met(ratio_tot is not None and ratio_tot <= 0.2)
-                            + ("" if ratio_core is None else f" (identification only: {_met(ratio_core <= 0.2)})")])
+                            f"ours/theirs = {fmt(ratio_tot)} (totals), {fmt(ratio_core)} (identification only); "
+                            f"`--no-blackbox`: {fmt(nb_tot)} (totals), {fmt(nb_core)} (identification only)",
+                            f"default fit: {_met(ratio_tot is not None and ratio_tot <= 0.2)}"
+                            + ("" if nb_tot is None else f"; `--no-blackbox`: {_met(nb_tot <= 0.2)}")])
             targets.append(["validation RMSE no worse than the established", f"{fmt(o_rmse)} vs {fmt(e_rmse)} m/s^2",
                             _met(o_rmse is not None and e_rmse is not None and o_rmse <= e_rmse)])
 
@@ -432,7 +453,8 @@ def render(h: Harness, command: str) -> str:
             core = median(_core(r) for r in runs)
             core_cpu = median(_core_cpu(r) for r in runs)
             sel = median(r["stages"]["epoch_selection"]["cpu_s"] / max(1, r["epochs_run_selection"]) for r in runs)
-            fin = median(r["stages"]["final_residual"]["wall_s"] / max(1, r["selected_epoch"]) for r in runs)
+            fin = median((r["stages"].get("final_residual") or r["stages"].get("refit_final") or {}).get("wall_s", 0.0)
+                         / max(1, r["selected_epoch"]) for r in runs)  # refit_final: runs before the parallel final
             rss = median(r["peak_rss_mb"] for r in runs)
             child = median(r["children_maxrss_mb"] for r in runs)
             pts.append((float(f), n, tot, cpu, core, core_cpu, sel, rss, child))
@@ -442,7 +464,7 @@ def render(h: Harness, command: str) -> str:
                          when])
         L.append(table(["drive", "samples", "train windows", "total wall s", "identification wall s",
                         "identification CPU s", "epochs sel/final", "CPU s/epoch (selection)",
-                        "wall s/epoch (final, child process)", "peak RSS MB main", "peak RSS MB black box", "runs",
+                        "wall s/epoch (final, child process)", "peak RSS MB main", "peak RSS MB largest child", "runs",
                         "measured"], rows))
         L.append("")
         if len(pts) >= 2:
@@ -460,17 +482,18 @@ def render(h: Harness, command: str) -> str:
             measured16 = [p for p in pts if p[0] == 16.0]
             if measured16:
                 p16 = measured16[0]
-                ratio, rss16 = p16[3] / base[3], p16[7] + p16[8]
-                how = "measured; memory = main + black-box child, summed (an upper bound: they overlap only partly)"
+                ratio, rss16 = p16[3] / base[3], p16[7] + CHILDREN * p16[8]
+                how = (f"measured; memory = main + {CHILDREN} x the largest child process (the black box and the final "
+                       "residual train concurrently), an upper bound")
             else:
                 ratio = (16.0 * base[1] / base[1]) ** b_cpu if b_cpu is not None else None
                 # memory: linear fit of peak RSS (main + black box) in samples, extrapolated
-                xs, ys = [p[1] for p in pts], [p[7] + p[8] for p in pts]
+                xs, ys = [p[1] for p in pts], [p[7] + CHILDREN * p[8] for p in pts]
                 k = (ys[-1] - ys[0]) / (xs[-1] - xs[0]) if xs[-1] != xs[0] else 0.0
                 rss16 = ys[0] + k * (16 * base[1] - xs[0])
                 how = f"extrapolated from {', '.join(f'{p[0]:g}x' for p in pts)} (16x not measured)"
             L.append(f"16x the default drive ({how}): CPU time x{fmt(ratio)} of 1x (exponent {fmt(b_cpu)}), peak RSS "
-                     f"main + black box ~{fmt(rss16)} MB. A time ratio of 20 at 16x samples is an exponent of "
+                     f"main + children ~{fmt(rss16)} MB. A time ratio of 20 at 16x samples is an exponent of "
                      f"{math.log(20) / math.log(16):.3f}.")
             L.append("")
             targets.append(["scaling: 16x the samples <= 20x the time", f"x{fmt(ratio)} CPU time ({how})",
@@ -522,20 +545,23 @@ def render(h: Harness, command: str) -> str:
         sa = thr.get("standalone torch module (nnodely export), dict call", {}).get("4096", {}).get("samples_per_s")
         fu = thr.get("fused float32, a_hat only (TorchScript)", {}).get("4096", {}).get("samples_per_s")
         fa = thr.get("fused float32, all outputs (TorchScript)", {}).get("4096", {}).get("samples_per_s")
+        ff = thr.get("exported vehicle_fused.pt (torch.jit.load), a_hat", {}).get("4096", {}).get("samples_per_s")
         if sa is not None:
             targets.append([">= 1e6 samples/s at batch 4096 (exported torch module)",
-                            f"nnodely export {fmt(sa)}; fused a_hat {fmt(fu)}, fused all outputs {fmt(fa)}",
-                            f"export: {_met(sa >= 1e6)}; fused: {_met(fu is not None and fu >= 1e6)}"])
+                            f"nnodely export `vehicle.py` {fmt(sa)}; exported `vehicle_fused.pt` a_hat {fmt(ff)} "
+                            f"(in-process fused a_hat {fmt(fu)}, all outputs {fmt(fa)})",
+                            f"vehicle.py: {_met(sa >= 1e6)}; vehicle_fused.pt: {_met(ff is not None and ff >= 1e6)}"])
         p_sa = lat.get("standalone torch module, dict call", {}).get("p99_ms")
         p_tr = lat.get("standalone traced + frozen", {}).get("p99_ms")
         p_fu = lat.get("fused float32 a_hat (TorchScript, incl. packing)", {}).get("p99_ms")
         p_np = lat.get("fused float64 numpy step", {}).get("p99_ms")
+        p_ff = lat.get("exported vehicle_fused.pt a_hat (incl. packing)", {}).get("p99_ms")
         if p_sa is not None:
             targets.append(["p99 single-sample latency <= 1 ms",
-                            f"export {fmt(p_sa)} ms, traced {fmt(p_tr)} ms, fused TorchScript {fmt(p_fu)} ms, "
-                            f"fused numpy {fmt(p_np)} ms",
-                            f"export: {_met(p_sa <= 1)}; traced: {_met(p_tr is not None and p_tr <= 1)}; "
-                            f"fused: {_met(p_fu is not None and p_fu <= 1)}"])
+                            f"`vehicle.py` {fmt(p_sa)} ms, traced {fmt(p_tr)} ms, `vehicle_fused.pt` {fmt(p_ff)} ms, "
+                            f"in-process fused TorchScript {fmt(p_fu)} ms, fused numpy {fmt(p_np)} ms",
+                            f"vehicle.py: {_met(p_sa <= 1)}; traced: {_met(p_tr is not None and p_tr <= 1)}; "
+                            f"vehicle_fused.pt: {_met(p_ff is not None and p_ff <= 1)}"])
 
     # ---- profile
     pr = R.get("profile")
@@ -575,11 +601,11 @@ def render(h: Harness, command: str) -> str:
                      "tracemalloc's, numpy arrays only):")
             L.append("")
             L.append(table(["formulation", "CPU s", "peak MB", "max |theta - theta_ref|", "cond(Phi)"], [
-                ["`solve_lsq` today: reduced QR of the stacked system + a second QR for cond", q["solve_lsq_cpu_s"],
+                ["before: reduced QR of the stacked system + a second QR for cond", q["solve_lsq_cpu_s"],
                  q["solve_lsq_peak_mb"], 0, q["one_qr_cond"][0]],
                 ["one R-only QR of [Phi | y], ridge rows stacked on R", q["one_qr_cpu_s"], q["one_qr_peak_mb"],
                  q["one_qr_max_abs_theta_difference"], q["one_qr_cond"][1]],
-                ["blocked R-only QR, 8192 windows per block (memory independent of N)", q["blocked_qr_cpu_s"],
+                ["now (`solve_lsq_blocks`): blocked R-only QR, 8192 windows per block (memory independent of N)", q["blocked_qr_cpu_s"],
                  q["blocked_qr_peak_mb"], q["blocked_qr_max_abs_theta_difference"], q["blocked_qr_cond"][1]],
             ]))
             L.append("")

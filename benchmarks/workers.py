@@ -322,6 +322,9 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
         tr = traced(*[torch.as_tensor(w32[k]) for k in order]).reshape(-1).double().numpy()
     fused32 = export.fused_model(vm, torch.float32)
     fused64 = export.fused_model(vm, torch.float64)
+    import tempfile
+
+    fused_file, fused_layout = export.load_fused(export.export_fused(vm, Path(tempfile.mkdtemp(prefix="fused-"))))
     f32 = fused32.predict(w32)
     f64 = fused64.predict(windows)
     steps = np.array([fused64.step({k: v[i:i + 1] for k, v in windows.items()}) for i in range(0, n_all, 97)])
@@ -373,6 +376,7 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
             ut, gt = torch.as_tensor(u), torch.as_tensor(g)
             add("fused float32, all outputs (TorchScript)", b, lambda: fused32.run(ut, gt))
             add("fused float32, a_hat only (TorchScript)", b, lambda: fused32.run_a_hat(ut, gt))
+            add("exported vehicle_fused.pt (torch.jit.load), a_hat", b, lambda: fused_file.a_hat(ut, gt))
             u64, g64 = fused64.pack(windows_slice(windows, b))
             ut64, gt64 = torch.as_tensor(u64), torch.as_tensor(g64)
             add("fused float64, a_hat only (TorchScript)", b, lambda: fused64.run_a_hat(ut64, gt64))
@@ -399,6 +403,9 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
         lat["fused float32 a_hat (TorchScript, incl. packing)"] = _latency(
             lambda: float(fused32.run_a_hat(*[torch.from_numpy(x) for x in fused32.pack(one)])), calls)
         lat["fused float64 numpy step"] = _latency(lambda: fused64.step(one64), calls)
+        lat["exported vehicle_fused.pt a_hat (incl. packing)"] = _latency(
+            lambda: float(fused_file.a_hat(*[torch.from_numpy(x.astype(np.float32))
+                                             for x in export.pack_windows(fused_layout, one)])), calls)
         lat["nnodely Modely(...) public call"] = _latency(
             lambda: vm.modely({k: v for k, v in one64.items()}, sampled=True)["a_hat"][0], max(50, calls // 10))
     res["latency"] = lat

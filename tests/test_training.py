@@ -56,6 +56,57 @@ def test_bounds_hold_and_ridge_shrinks():
     assert big.cond_ridge < res.cond_ridge <= res.cond
 
 
+def test_blocked_lsq_equals_the_direct_ridge_solution():
+    """Phi folded block by block gives the same theta, conditioning and fit RMSE as an independent
+    dense solve of the stacked ridge system (unbounded case: the normal equations)."""
+    spec, vm, truth, series, ends, a = _noiseless(seed=6)
+    rng = np.random.default_rng(1)
+    target = a + rng.normal(0, 0.05, a.size)
+    infos = {n: i for n, i in vm.params.items()}
+    free = {n: type(i)(i.shape, "signed", i.channel) if i.constraint == "nonneg" else i for n, i in infos.items()}
+    lam = 1e-3
+    build = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    blocked = stage1.solve_lsq_blocks(build, ends, target, free, lam, block=377)
+    whole = stage1.solve_lsq(build(ends), target, free, lam)
+    reg = build(ends)
+    n, p = reg.phi.shape
+    y = target - reg.fixed
+    theta = np.linalg.solve(reg.phi.T @ reg.phi / n + lam * np.eye(p), reg.phi.T @ y / n)
+    np.testing.assert_allclose(reg.pack(blocked.values), theta, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(reg.pack(whole.values), theta, rtol=0, atol=1e-7)
+    sv = np.linalg.svd(reg.phi / np.sqrt(n), compute_uv=False)
+    assert abs(blocked.cond - sv[0] / sv[-1]) < 1e-6 * blocked.cond
+    sv_r = np.sqrt(sv ** 2 + lam)
+    assert abs(blocked.cond_ridge - sv_r[0] / sv_r[-1]) < 1e-6 * blocked.cond_ridge
+    rmse = np.sqrt(np.mean((reg.phi @ reg.pack(blocked.values) - y) ** 2))
+    assert abs(blocked.rmse_fit - rmse) < 1e-9 and blocked.n_windows == n
+
+
+def test_projected_adam_step_is_torch_adam_bit_for_bit():
+    """Without active bounds, the optimizer nnodely drives equals torch.optim.Adam exactly (coupled
+    weight decay, several groups, a frozen lr-0 group, a parameter without gradient)."""
+    import torch
+
+    from phvehicle.models.projected import _ProjectedAdamStep
+
+    gen = torch.Generator().manual_seed(3)
+    make = lambda: [torch.nn.Parameter(torch.randn(s, generator=gen)) for s in ((25, 1), (64, 64), (64,), (3,))]  # noqa: E731
+    ours_p = make()
+    ref_p = [torch.nn.Parameter(p.detach().clone()) for p in ours_p]
+    groups = lambda ps: [{"params": ps[:2], "lr": 2e-3}, {"params": ps[2], "lr": 0.0}, {"params": [ps[3]]}]  # noqa: E731
+    ours = _ProjectedAdamStep(groups(ours_p), bounded=[], clip_norm=None, lr=5e-4, weight_decay=1e-5)
+    ref = torch.optim.Adam(groups(ref_p), lr=5e-4, weight_decay=1e-5)
+    for step in range(7):
+        grads = [torch.randn(p.shape, generator=gen) for p in ours_p]
+        for opt, ps in ((ours, ours_p), (ref, ref_p)):
+            opt.zero_grad()
+            for i, (p, g) in enumerate(zip(ps, grads)):
+                p.grad = None if (i == 3 and step % 3 == 0) else g.clone()
+            opt.step()
+        for a, b in zip(ours_p, ref_p):
+            assert torch.equal(a, b)
+
+
 def test_projected_gradient_keeps_constraints_every_step():
     spec, vm, truth, series, ends, a = _noiseless(seed=2, n=2000)
     target = a.copy()

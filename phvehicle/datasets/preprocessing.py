@@ -8,7 +8,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from phvehicle.datasets.schema import DataError, Drive
 
@@ -161,6 +160,10 @@ def grade_profile(s: np.ndarray, h: np.ndarray, v: np.ndarray, smoothing_m: floa
     win = max(5, int(round(smoothing_m / GRID_STEP_M)) | 1)
     win = min(win, nbins if nbins % 2 else nbins - 1)
     poly = min(2, win - 1)
+    # imported here: scipy.signal takes ~1 s to import, and the parallel training jobs, which only
+    # unpickle a `Prepared`, never reconstruct a grade
+    from scipy.signal import savgol_filter
+
     smooth = savgol_filter(hg, win, poly, mode="interp")
     slope = savgol_filter(hg, win, poly, deriv=1, delta=GRID_STEP_M, mode="interp")
     centre = grid + 0.5 * GRID_STEP_M

@@ -15,6 +15,7 @@ import numpy as np
 from phvehicle.models import channels as ch
 from phvehicle.models.features import FEATURE_INPUT, FeatureMap, feature_input
 from phvehicle.models.nn import nn
+from phvehicle.models.projected import ProjectedAdam
 from phvehicle.models.spec import ModelSpec
 from phvehicle.models.vehicle import TARGET, VehicleModel, nn_input_windows
 from phvehicle.training.config import TrainConfig
@@ -48,7 +49,7 @@ def train_blackbox(bb: VehicleModel, train_names: list[str], val_names: list[str
             return True
         return False
 
-    opt = nn.Adam({}, [])
+    opt = ProjectedAdam({}, clip_norm=None)  # plain Adam: no bounds, no clipping
     hist = train(bb.modely, models="blackbox", train_names=train_names, val_names=val_names,
                  epochs=cfg.blackbox_epochs, gains={"bb": 1.0}, optimizer=opt, lr=cfg.blackbox_lr,
                  weight_decay=cfg.weight_decay, batch=cfg.batch, watch="bb", stage="blackbox",

@@ -83,9 +83,9 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
     series = prep.series()
     infos = {n: i for n, i in vm_template.params.items() if i.channel != "residual"}
     if cfg.stage1 == "lsq":
-        reg = backbone_regressors(spec, prep.scales, series, ends)
         gear = series["gear"][ends] if "gear" in series else None
-        res = stage1.solve_lsq(reg, prep.acc_bar[ends], infos, cfg.lambda_fir, gear, spec.drive.gears)
+        res = stage1.solve_lsq_blocks(lambda e: backbone_regressors(spec, prep.scales, series, e), ends,
+                                      prep.acc_bar[ends], infos, cfg.lambda_fir, gear, spec.drive.gears)
         return res.values, res
     vm = build_vehicle(spec, prep.scales, seed=cfg.seed)
     names = load_runs(vm.modely, series, ends, max(vm.windows.values()), "s1_")
