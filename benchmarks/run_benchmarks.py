@@ -51,7 +51,7 @@ STAGE_LABEL = {
     "blackbox_wait": "waiting for the black-box process",
     "evaluation": "evaluation on validation",
     "figures": "report figures + history",
-    "export": "export (nnodely JSON, torch, ONNX)",
+    "export": "export (nnodely JSON, torch, ONNX, fused TorchScript)",
     "total": "total `phvehicle fit` (from CLI start)",
 }
 SMOKE_CONFIG = {"max_epochs": 3, "patience": 2, "blackbox_epochs": 2, "gradient_epochs": 3}
@@ -183,8 +183,9 @@ class Harness:
             data = self.drive(f)
             runs = [self.worker("fit", self.fit_args(data, f"scale-{f:g}x-{i}"), f"scale-{f:g}x-{i}", rep=i)
                     for i in range(self.a.scaling_repeats)]
-            store[f"{f:g}"] = {"runs": runs, "data": data, "at": time.strftime("%Y-%m-%d %H:%M"),
-                               "simulator": simulator_digest()}
+            # `save` replaces self.results with the merged file, so the store is looked up again each time
+            self.results.setdefault("scaling", {}).setdefault("factors", {})[f"{f:g}"] = {
+                "runs": runs, "data": data, "at": time.strftime("%Y-%m-%d %H:%M"), "simulator": simulator_digest()}
             self.save()
 
     def inference(self) -> None:
@@ -394,12 +395,13 @@ def render(h: Harness, command: str) -> str:
         L.append(table(["pipeline", "validation RMSE m/s^2", "wall s (total)", "wall s (identification only)",
                         "CPU s (process)", "CPU s (identification only)", "runs"], rows))
         L.append("")
-        L.append("*Total*: ours is the whole `phvehicle fit` (identification, black-box baseline in a parallel "
-                 "process, evaluation, figures, report, three exports); the established one is everything its "
-                 "worker does after imports (data preparation, graph, loading, training with a validation pass per "
-                 "epoch, evaluation). *Identification only*: ours = load + preprocess + stage 1 + epoch selection + "
-                 "refit and final residual; established = graph + data loading + training. CPU s (process) includes "
-                 "imports and, for ours, the black-box child process.")
+        L.append("*Total*: ours is the whole `phvehicle fit` (identification, the final residual and the black-box "
+                 "baseline in parallel processes, evaluation, figures, report, four exports); the established one is "
+                 "everything its worker does after imports (data preparation, graph, loading, training with a "
+                 "validation pass per epoch, evaluation). *Identification only*: ours = load + preprocess + stage 1 + "
+                 "stage-1 refit + epoch selection + the wait for the final residual; established = graph + data "
+                 "loading + training. CPU s (process) includes imports and, for ours, the child processes; CPU s "
+                 "(identification only) is the main process's.")
         L.append("")
         if est:
             ratio_tot = o_tot / e_tot if e_tot else None
@@ -457,14 +459,16 @@ def render(h: Harness, command: str) -> str:
                          / max(1, r["selected_epoch"]) for r in runs)  # refit_final: runs before the parallel final
             rss = median(r["peak_rss_mb"] for r in runs)
             child = median(r["children_maxrss_mb"] for r in runs)
-            pts.append((float(f), n, tot, cpu, core, core_cpu, sel, rss, child))
+            tree = median(r.get("tree_peak_rss_mb") for r in runs)
+            pts.append((float(f), n, tot, cpu, core, core_cpu, sel, rss, child, tree))
             when = entry.get("at") or (st or {}).get("at", "-")
             rows.append([f"{float(f):g}x", n, runs[0]["windows"]["train"], tot, core, core_cpu,
-                         f"{runs[0]['epochs_run_selection']}/{runs[0]['selected_epoch']}", sel, fin, rss, child, len(runs),
-                         when])
+                         f"{runs[0]['epochs_run_selection']}/{runs[0]['selected_epoch']}", sel, fin, rss, child,
+                         tree if tree is not None else "-", len(runs), when])
         L.append(table(["drive", "samples", "train windows", "total wall s", "identification wall s",
                         "identification CPU s", "epochs sel/final", "CPU s/epoch (selection)",
-                        "wall s/epoch (final, child process)", "peak RSS MB main", "peak RSS MB largest child", "runs",
+                        "wall s/epoch (final, child process)", "peak RSS MB main", "peak RSS MB largest child",
+                        "peak RSS MB, whole process tree (sampled)", "runs",
                         "measured"], rows))
         L.append("")
         if len(pts) >= 2:
@@ -482,9 +486,14 @@ def render(h: Harness, command: str) -> str:
             measured16 = [p for p in pts if p[0] == 16.0]
             if measured16:
                 p16 = measured16[0]
-                ratio, rss16 = p16[3] / base[3], p16[7] + CHILDREN * p16[8]
-                how = (f"measured; memory = main + {CHILDREN} x the largest child process (the black box and the final "
-                       "residual train concurrently), an upper bound")
+                ratio = p16[3] / base[3]
+                if p16[9] is not None:
+                    rss16 = p16[9]
+                    how = "measured; memory = the whole process tree (main + children), sampled every 0.2 s"
+                else:
+                    rss16 = p16[7] + CHILDREN * p16[8]
+                    how = (f"measured; memory = main + {CHILDREN} x the largest child process (the black box and the "
+                           "final residual train concurrently), an upper bound")
             else:
                 ratio = (16.0 * base[1] / base[1]) ** b_cpu if b_cpu is not None else None
                 # memory: linear fit of peak RSS (main + black box) in samples, extrapolated
@@ -533,12 +542,15 @@ def render(h: Harness, command: str) -> str:
         L.append("")
         L.append(table(["comparison", "max abs difference"], [[k, v] for k, v in inf["parity_max_abs_mps2"].items()]))
         L.append("")
-        L.append("Before / after: the nnodely export (`vehicle.py`, dict call) is the *before*; "
-                 "`export.trace_standalone` (trace + freeze + optimize_for_inference of the same module) and "
-                 "`export.fused_model` (the graph folded into one input matrix, a per-gear bias gather, the "
-                 "residual's dense layers and the road-load polynomial; backbone in float64, residual in float32 "
-                 "with tanh written as 2 sigmoid(2x) - 1) are the *after*. The fused evaluator is tested against "
-                 "nnodely on every window (table above) and in `tests/test_benchmarks.py` (<= 1e-6).")
+        L.append("Before / after: the nnodely export (`vehicle.py`, dict call) is the *before*. Two are the *after*. "
+                 "`export.trace_standalone` traces, freezes and runs optimize_for_inference on the same module. "
+                 "`export.fused_model` folds the graph into one input matrix, a per-gear row gather, the residual's "
+                 "dense layers and the road-load polynomial, with tanh written as 2 sigmoid(2x) - 1 in float32. "
+                 "`export.export_fused` saves it as `export/vehicle_fused.pt`, measured here after "
+                 "`torch.jit.load`. Its `a_hat` path does the residual's first layer and every gear's backbone in "
+                 "one float32 matrix product; `forward` (all outputs) keeps the backbone in float64. The fused "
+                 "evaluator is tested against nnodely on every window (table above), in "
+                 "`tests/test_benchmarks.py` and in `tests/test_export.py` (<= 1e-6).")
         L.append("")
         L.append(f"Reproduce: `{inf['command']}`.")
         L.append("")

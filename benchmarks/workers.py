@@ -105,8 +105,57 @@ def _epochs(history_csv: Path) -> dict[str, int]:
     return counts
 
 
+class TreeRSS:
+    """Samples the resident memory of this process plus all its descendants (every 0.2 s, from /proc):
+    the peak of the sum is the memory the whole fit holds at once, children included."""
+
+    def __init__(self, period_s: float = 0.2) -> None:
+        import threading
+
+        self.peak_kb = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(period_s,), daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _tree(pid: int) -> list[int]:
+        out, todo = [], [pid]
+        while todo:
+            p = todo.pop()
+            out.append(p)
+            try:
+                for task in os.listdir(f"/proc/{p}/task"):
+                    with open(f"/proc/{p}/task/{task}/children") as fh:
+                        todo.extend(int(c) for c in fh.read().split())
+            except OSError:
+                continue
+        return out
+
+    @staticmethod
+    def _rss_kb(pid: int) -> int:
+        try:
+            with open(f"/proc/{pid}/status") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1])
+        except OSError:
+            pass
+        return 0
+
+    def _run(self, period_s: float) -> None:
+        me = os.getpid()
+        while not self._stop.wait(period_s):
+            self.peak_kb = max(self.peak_kb, sum(self._rss_kb(p) for p in self._tree(me)))
+
+    def stop_mb(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        return self.peak_kb / 1024.0
+
+
 def fit_worker(a: dict[str, Any]) -> dict[str, Any]:
     _set_threads()
+    tree = TreeRSS()
     clock = StageClock()
     from phvehicle.datasets.embedded import default_drive, default_drive_path
     from phvehicle.datasets.io import load_drive
@@ -155,6 +204,7 @@ def fit_worker(a: dict[str, Any]) -> dict[str, Any]:
         "load": load,
         "stages": stages,
         "peak_rss_mb": clock.peak_mb(),
+        "tree_peak_rss_mb": tree.stop_mb(),
         "children_maxrss_mb": children.ru_maxrss / 1024.0,
         "children_cpu_s": children.ru_utime + children.ru_stime,
         "self_cpu_s": time.process_time(),

@@ -75,15 +75,18 @@ def run_blackbox(spec: ModelSpec, prep: Any, ends: Any, cfg: TrainConfig, progre
     t0 = time.perf_counter()
     series = prep.series()
     zmap = FeatureMap(spec, prep.scales)
-    sets = {name: getattr(ends, name) for name in ("fit", "monitor", "train", "val", "val_all")}
-    z = {name: zmap(series, e) for name, e in sets.items()}
     bb = build_blackbox(spec, prep.scales, zmap.dim, cfg.seed)
-    table = lambda name: {FEATURE_INPUT: z[name], TARGET: series[TARGET][sets[name]]}  # noqa: E731
-    fit_names = load_table(bb.modely, "bbfit", table("fit"))
-    mon_names = load_table(bb.modely, "bbmon", table("monitor"))
+    table = lambda e: {FEATURE_INPUT: zmap(series, e), TARGET: series[TARGET][e]}  # noqa: E731
+    fit_names = load_table(bb.modely, "bbfit", table(ends.fit))
+    mon_names = load_table(bb.modely, "bbmon", table(ends.monitor))
     history = train_blackbox(bb, fit_names, mon_names, cfg, progress)
-    outputs = {name: run_graph(bb, {FEATURE_INPUT: z[name][:, None, :], TARGET: np.zeros((len(z[name]), 1, 1))})["a_bb"]
-               for name in ("train", "val", "val_all")}
+
+    def predict(e: np.ndarray, chunk: int = 65536) -> np.ndarray:  # z per chunk: never every set at once
+        parts = [run_graph(bb, {FEATURE_INPUT: zmap(series, e[lo:lo + chunk])[:, None, :],
+                                TARGET: np.zeros((len(e[lo:lo + chunk]), 1, 1))})["a_bb"] for lo in range(0, len(e), chunk)]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    outputs = {name: predict(getattr(ends, name)) for name in ("train", "val", "val_all")}
     return BlackboxResult(outputs, history, time.perf_counter() - t0)
 
 

@@ -31,8 +31,29 @@ def load_runs(modely: Any, series: Mapping[str, np.ndarray], ends: np.ndarray, h
 
 def load_table(modely: Any, name: str, columns: Mapping[str, np.ndarray]) -> list[str]:
     """Load one set of windows given per window (every input of the graph has a one-sample window:
-    a value or one row of z per window) as the nnodely dataset `name`."""
-    modely.loadData(name, {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()})
+    a value or one row of z per window) as the nnodely dataset `name`.
+
+    nnodely's `loadData` converts an input of dimension > 1 through a Python list of every value
+    (`np.array(x.tolist())`), ~30 bytes per number: 1.7 GB and seconds for z at 16x the default drive.
+    So nnodely loads the first two windows itself (its checks and bookkeeping), and the arrays it
+    would have built, [N, 1, dim] float64, are then put in place of that stub.
+    """
+    n = {len(v) for v in columns.values()}
+    if len(n) != 1:
+        raise ValueError(f"dataset {name}: columns of different lengths {sorted(n)}")
+    (rows,) = n
+    inputs = modely._model_def["Inputs"]
+    if any(int(inputs[k]["ntot"]) != 1 for k in columns) or rows < 2:
+        modely.loadData(name, {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()})
+        return [name]
+    modely.loadData(name, {k: np.asarray(v[:2], dtype=np.float64) for k, v in columns.items()})
+    for k, v in columns.items():
+        stub = modely._data[name][k]
+        full = np.asarray(v, dtype=np.float64).reshape(rows, 1, -1)
+        if full.shape[1:] != stub.shape[1:]:
+            raise ValueError(f"dataset {name}: input '{k}' has shape {full.shape[1:]}, nnodely expects {stub.shape[1:]}")
+        modely._data[name][k] = full
+    modely._num_of_samples[name] = rows
     return [name]
 
 

@@ -196,6 +196,7 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
             final_job = ChildJob("final-residual", stage2.final_residual_job,
                                  ((spec, prep.scales, values, cfg.seed), train_set, cfg.max_epochs, cfg), threads=_threads())
             jobs.append(final_job)
+            train_set = None  # the child has its copy
             say("final residual (0-36 km) training in a parallel process until the epoch selection ends")
     t["stage1_refit"] = time.perf_counter() - t0
     say(f"stage 1 refitted on 0-{prep.splits.train_end_km:.1f} km in {t['stage1_refit']:.2f} s")
