@@ -276,7 +276,15 @@ def render(h: Harness, command: str) -> str:
     L.append("")
     invs = R.get("invocations") or [{"command": command, "sections": list(SECTIONS), "at": R.get("started"),
                                       "finished": "-"}]
-    L.append("Measured by:")
+    # only invocations whose numbers are still shown: the latest one for each section / scaling factor
+    latest: dict[str, int] = {}
+    for i, inv in enumerate(invs):
+        for sec in inv["sections"]:
+            keys = [f"scaling {x}" for x in str(inv.get("scales", "")).split(",") if x] if sec == "scaling" else [sec]
+            for key in keys:
+                latest[key] = i
+    invs = [inv for i, inv in enumerate(invs) if i in set(latest.values())]
+    L.append("Measured by (the invocations whose numbers are shown):")
     L.append("")
     for inv in invs:
         what = ", ".join(inv["sections"]) + (f" {inv['scales']}" if inv.get("scales") else "")
