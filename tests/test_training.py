@@ -159,8 +159,14 @@ def test_stage2_trains_only_the_residual(short_drive_dir):
     for name in trained:
         assert trained[name].shape == before[name].shape
     assert not np.array_equal(trained["res_W3"], before["res_W3"])
-    assert np.array_equal(vm.parameter_values()["wd_g3"], before["wd_g3"])  # the backbone is untouched
     assert hist.epochs_run == 5 and min(hist.train["fit"][1:]) < hist.train["fit"][0]
+    # written back into the vehicle graph (split first layer, backbone unchanged), the trained residual
+    # lowers the full graph's error on the training windows
+    after = build_vehicle(spec, prep.scales, {**before, **trained})
+    out1 = run_graph(after, graph_windows(after, prep.series(), ends.fit))
+    np.testing.assert_array_equal(out1["a_fir"], out0["a_fir"])
+    y = prep.acc_bar[ends.fit]
+    assert np.mean((out1["a_hat"] - y) ** 2) < np.mean((out0["a_hat"] - y) ** 2)
 
 
 def test_frozen_graph_equals_the_full_graph(short_drive_dir):
@@ -193,7 +199,6 @@ def test_frozen_graph_equals_the_full_graph(short_drive_dir):
     fit_full = np.mean(((full["a_hat"] - data.target) / s_a) ** 2)
     fit_frozen = np.mean(((out["a_hat"] - data.target) / s_a) ** 2)
     assert abs(fit_full - fit_frozen) < 1e-6 * fit_full
-    del torch
 
 
 def test_end_to_end_fit_on_a_short_drive(fitted_run):

@@ -4,7 +4,7 @@ z_k depends on the data and the normalisation constants only, not on any paramet
 and the black-box baseline evaluate it once per window and train over the matrix Z [N, D]. The
 graph below declares the very feature streams the residual channel reads (`channels.residual_features`),
 so Z holds exactly the float32 values the full vehicle graph computes. Columns follow the feature
-groups in spec order (`feature_layout`), each window oldest sample first, as the groups' Fir rows.
+groups in spec order (`FeatureMap.layout`), each window oldest sample first, as the groups' Fir rows.
 """
 
 from __future__ import annotations

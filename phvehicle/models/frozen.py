@@ -8,8 +8,7 @@ are evaluated once per window and enter this graph as inputs:
 with the same MLP f, the same losses 'fit' and 'pen' of eq. (46) and the same parameters as the full
 vehicle graph, except that the first layer's per-group weights `res_W1_<group>` are one matrix
 `res_W1_z` here (`features.stack_first_layer` / `split_first_layer`). Every epoch then costs the
-MLP alone instead of the backbone's FIRs, gear selection and window slicing. `build_dense_mlp`
-is the black-box baseline's graph over the same z_k.
+MLP alone instead of the backbone's FIRs, gear selection and window slicing.
 """
 
 from __future__ import annotations

@@ -82,8 +82,11 @@ def run_blackbox(spec: ModelSpec, prep: Any, ends: Any, cfg: TrainConfig, progre
     history = train_blackbox(bb, fit_names, mon_names, cfg, progress)
 
     def predict(e: np.ndarray, chunk: int = 65536) -> np.ndarray:  # z per chunk: never every set at once
-        parts = [run_graph(bb, {FEATURE_INPUT: zmap(series, e[lo:lo + chunk])[:, None, :],
-                                TARGET: np.zeros((len(e[lo:lo + chunk]), 1, 1))})["a_bb"] for lo in range(0, len(e), chunk)]
+        parts = []
+        for lo in range(0, len(e), chunk):
+            part = e[lo:lo + chunk]
+            parts.append(run_graph(bb, {FEATURE_INPUT: zmap(series, part)[:, None, :],
+                                        TARGET: np.zeros((len(part), 1, 1))})["a_bb"])
         return np.concatenate(parts) if parts else np.zeros(0)
 
     outputs = {name: predict(getattr(ends, name)) for name in ("train", "val", "val_all")}
