@@ -25,9 +25,9 @@ TRAIN_KM_PER_DEFAULT = 36.0
 
 
 def simulator_digest() -> str:
-    import phvehicle.datasets.simulator as sim
+    from phvehicle.datasets.embedded import simulator_digest as digest
 
-    return hashlib.sha256(Path(sim.__file__).read_bytes()).hexdigest()[:12]
+    return digest()
 
 
 def scaled_drive(factor: float, cache: Path, seed: int = 7) -> Path:

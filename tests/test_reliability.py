@@ -981,18 +981,19 @@ def _degenerate_drive() -> tuple[pd.DataFrame, pd.DataFrame]:
 
     Returns the degenerate drive and the same drive with its original gears and brake (for predict)."""
     from phvehicle.datasets import simulator as sm
+    from phvehicle.datasets.simulator import route
 
-    real = sm._altitude
+    real = route._altitude
 
     def flat(rng, s, flat_at):
         alt, grade = real(rng, s, flat_at)
         return np.full_like(alt, 250.0), np.zeros_like(grade)
 
-    sm._altitude = flat
+    route._altitude = flat
     try:
         sim = sm.simulate(SEED, MINUTES)
     finally:
-        sm._altitude = real
+        route._altitude = real
     f = sim.frame.copy()
     s = np.concatenate(([0.0], np.cumsum(f["vel"].to_numpy()[:-1]) * 0.05))
     train = s / 1000 < s[-1] / 1000 * 36.0 / 55.7  # the scaled official training segment

@@ -17,15 +17,18 @@ DEFAULT_SEED = 7
 DEFAULT_MINUTES = 50.0
 
 
-def _simulator_digest() -> str:
-    """The cache key follows the simulator's source, so a changed simulator never serves a stale drive."""
-    source = Path(__file__).with_name("simulator.py").read_bytes()
-    return hashlib.sha256(source).hexdigest()[:12]
+def simulator_digest() -> str:
+    """The cache key follows the simulator package's source (every module, by name), so a changed
+    simulator never serves a stale drive."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).with_name("simulator").glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
 
 
 def cache_dir() -> Path:
     root = Path(os.environ.get("PHVEHICLE_CACHE", Path.home() / ".cache" / "phvehicle"))
-    return root / f"default-drive-seed{DEFAULT_SEED}-{_simulator_digest()}"
+    return root / f"default-drive-seed{DEFAULT_SEED}-{simulator_digest()}"
 
 
 def default_drive_path() -> Path:
