@@ -36,6 +36,8 @@ def _data_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from phvehicle.training.config import STAGE1_SOLVERS, TrainConfig
+
     parser = argparse.ArgumentParser(prog="phvehicle", description=(
         "Port-Hamiltonian-inspired identification of longitudinal vehicle dynamics from drive logs."))
     parser.add_argument("--version", action="version", version=f"phvehicle {_version()}")
@@ -69,8 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mass", type=float, help="vehicle mass in kg (overrides [vehicle] mass_kg)")
     p.add_argument("--out", type=Path, help="run folder (default: runs/<timestamp>)")
     p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
-    p.add_argument("--stage1", choices=["lsq", "gradient"], default="lsq",
-                   help="backbone solver: bounded least squares (default) or nnodely projected gradient")
+    p.add_argument("--stage1", choices=list(STAGE1_SOLVERS), default=TrainConfig.stage1,
+                   help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
+                        "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
+                        f"nnodely projected gradient (default {TrainConfig.stage1})")
     p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
@@ -228,7 +232,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     import torch
 
     from phvehicle.datasets.embedded import default_drive
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+    from phvehicle.models.spec import DEFAULT_SPEC, load_spec, spec_to_toml
     from phvehicle.report.fitrun import write_fit_run
     from phvehicle.report.run import check_out_dir, staged_run
     from phvehicle.training.config import TrainConfig
@@ -261,8 +265,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 "windows": {"fit": len(result.ends.fit), "monitor": len(result.ends.monitor),
                             "train": len(result.ends.train), "val": len(result.ends.val)},
                 "min_speed_mps": cfg.min_speed_mps, "model_spec": str(spec_path), "mass_kg": spec.mass}
-        metrics = write_fit_run(result, paths, data=data, spec_text=Path(spec_path).read_text(encoding="utf-8"),
-                                log=progress.log, t_start=t_start)
+        spec_text = spec_to_toml(result.spec, f"model spec resolved from {spec_path} for {data['file']}\n"
+                                 "\"auto\" keys decided by the data (docs/model.md)")
+        metrics = write_fit_run(result, paths, data=data, spec_text=spec_text, log=progress.log, t_start=t_start)
     r = metrics["rmse_val"]
     progress.log(f"done in {metrics['timings_s']['total']:.1f} s: validation RMSE proposed {r['proposed']:.4f}, "
                  f"structured FIR {r['structured_fir']:.4f}"

@@ -34,6 +34,7 @@ def describe(path: str | Path | None = None) -> dict[str, Any]:
         "inputs": {n: w for n, w in vm.windows.items()},
         "momentum_balance": f"a_hat = ({terms.lstrip('+ ').strip()}) / M   (eq. 18)",
         "residual_bound_mps2": spec.residual.bound_mps2 if spec.residual.enabled else None,
+        "auto": sorted(spec.auto),
     }
 
 
@@ -47,4 +48,7 @@ def render(info: dict[str, Any]) -> str:
     for n, p in info["parameters"].items():
         lines.append(f"    {n:26s} {str(tuple(p['shape'])):10s} {p['constraint']}")
     lines.append("  inputs (samples per window): " + ", ".join(f"{k} {v}" for k, v in info["inputs"].items()))
+    if info["auto"]:
+        lines.append("  \"auto\" (shown as the full model; fit resolves them from the data's channels): "
+                     + ", ".join(info["auto"]))
     return "\n".join(lines)

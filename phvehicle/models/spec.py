@@ -40,6 +40,12 @@ MAX_SMOOTHING_M = 10_000.0
 MAX_RESIDUAL_BOUND = 10.0  # m/s^2, about 1 g (the paper's B is 0.45)
 MAX_HIDDEN, MAX_LAYERS = 1024, 8
 
+AUTO = "auto"
+# Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
+# Until then they hold the placeholder below, the paper's full model (what `model show` displays).
+AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "road.enabled", "brake.enabled", "grade.enabled",
+                       "grade.mode", "residual.features"})
+
 class SpecError(ValueError):
     """An invalid model description; the message names the file and the key."""
 
@@ -98,6 +104,11 @@ class ModelSpec:
     grade: GradeSpec = field(default_factory=GradeSpec)
     residual: ResidualSpec = field(default_factory=ResidualSpec)
     source: str = "<defaults>"
+    auto: frozenset[str] = AUTO_KEYS  # "table.key" still "auto": placeholders until resolved against a drive
+
+    @property
+    def resolved(self) -> bool:
+        return not self.auto
 
     @property
     def n_h(self) -> int:
@@ -113,6 +124,10 @@ class ModelSpec:
             raise SpecError(f"--mass must be in (0, {MAX_MASS_KG:g}] kg, got {mass_kg}")
         vehicle = VehicleSpec(mass_kg=float(mass_kg), sample_time_s=self.vehicle.sample_time_s, n_h=self.n_h)
         return _replace(self, vehicle=vehicle)
+
+    def replace(self, **tables: Any) -> "ModelSpec":
+        """A copy with some tables replaced (e.g. by the resolution of its "auto" keys)."""
+        return _replace(self, **tables)
 
     def required_columns(self) -> dict[str, str]:
         """Drive columns each enabled channel reads: column -> channel."""
@@ -168,13 +183,16 @@ def load_spec(path: str | Path | None = None) -> ModelSpec:
 def spec_from_dict(raw: dict[str, Any], source: str = "<dict>") -> ModelSpec:
     """Build a validated ModelSpec from a parsed TOML mapping."""
     sections: dict[str, Any] = {}
+    auto = set(AUTO_KEYS)
     for section, table in raw.items():
         if section not in _SECTIONS:
             raise SpecError(f"{source}: unknown table [{section}]; known: {', '.join(_SECTIONS)}")
         if not isinstance(table, dict):
             raise SpecError(f"{source}: [{section}] must be a table")
-        sections[section] = _build_section(section, table, source)
-    spec = ModelSpec(**sections, source=source)
+        given = {k: v for k, v in table.items() if not (f"{section}.{k}" in AUTO_KEYS and v == AUTO)}
+        auto -= {f"{section}.{k}" for k in given}
+        sections[section] = _build_section(section, given, source)
+    spec = ModelSpec(**sections, source=source, auto=frozenset(auto))
     _validate(spec)
     return spec
 
@@ -212,6 +230,7 @@ def _coerce(section: str, key: str, value: Any, default: Any, source: str) -> An
         ok = True
     if not ok:
         expected = f"a list of {type(default[0]).__name__}" if isinstance(default, tuple) else type(default).__name__
+        expected += ' or "auto"' if f"{section}.{key}" in AUTO_KEYS else ""
         raise SpecError(f"{where} must be {expected}, got {value!r}")
     return value
 
@@ -293,6 +312,8 @@ def check_drive(spec: ModelSpec, drive: Drive, gears_seen: set[int] | None = Non
         present = drive.has_alt_window if column == "alt1..alt21" else drive.has(column)
         if not present:
             hint = " (use [grade] mode = \"local_window\" for benchmark-format data)" if column == "alt" and drive.has_alt_window else ""
+            if column == "gear" and channel == "drive":
+                hint = " (a single-speed car needs no gear column: [drive] gears = [1] or \"auto\")"
             raise SpecError(
                 f"{drive.source}: column '{column}' needed by the {channel} channel of {spec.source} is not in the data; "
                 f"disable the channel or provide the column{hint}"
@@ -306,3 +327,25 @@ def check_drive(spec: ModelSpec, drive: Drive, gears_seen: set[int] | None = Non
                 f"{drive.source}: column 'gear' has gear(s) {missing} (first rows {[r + 2 for r in rows]}) "
                 f"missing from [drive] gears = {list(spec.drive.gears)} of {spec.source}"
             )
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+
+
+def spec_to_toml(spec: ModelSpec, header: str = "") -> str:
+    """Every key of `spec` as a TOML model file (the form a run stores); `load_spec` reads it back equal."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for section in _SECTIONS:
+        table = getattr(spec, section)
+        lines += ["", f"[{section}]"]
+        for f in fields(table):
+            key = f"{section}.{f.name}"
+            lines.append(f"{f.name} = {_toml_value(AUTO if key in spec.auto else getattr(table, f.name))}")
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -12,6 +12,7 @@ from phvehicle.datasets.preprocessing import prepare
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.postprocess import forces
+from phvehicle.models.resolve import complete_drive
 from phvehicle.models.spec import check_drive
 from phvehicle.report import evaluation as ev
 from phvehicle.report.loadrun import LoadedRun, load_run
@@ -21,6 +22,7 @@ MIN_SPEED = 1.0
 
 
 def _prepared(run: LoadedRun, drive: Drive):
+    drive = complete_drive(run.spec, drive)
     check_drive(run.spec, drive)
     prep = prepare(drive, run.spec.grade.smoothing_m, b_star=run.b_star)
     history = max(run.model.windows.values())
@@ -41,6 +43,22 @@ def _gear_warnings(run: LoadedRun, prep, ends: np.ndarray) -> tuple[list[str], n
             "(column flag_unfitted_gear) and excluded from the RMSE"], flag
 
 
+def _outside(run: LoadedRun, prep, ends: np.ndarray) -> np.ndarray:
+    """True at the windows that read an input outside the run's training range (extrapolation guard)."""
+    flags = ev.outside_range(prep, ends, run.state.get("input_ranges", {}), run.model.windows)
+    anyf = np.zeros(len(ends), dtype=bool)
+    for f in flags.values():
+        anyf |= f
+    return anyf
+
+
+def _outside_warning(flag: np.ndarray) -> list[str]:
+    if not flag.any():
+        return []
+    return [f"{int(flag.sum())} of {flag.size} samples ({100 * flag.mean():.1f} %) read an input outside the run's "
+            "training range: the model extrapolates there (column flag_outside_training_range)"]
+
+
 def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     """RMSE (moving samples, v >= 1 m/s, identified gears) and port diagnostics of a run on a drive."""
     run = load_run(root)
@@ -50,12 +68,16 @@ def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     moving = (prep.drive.column("vel")[ends] >= MIN_SPEED) & ~flag
     y = prep.acc_bar[ends]
     values = run.model.parameter_values()
+    flags = ev.outside_range(prep, ends[moving], run.state.get("input_ranges", {}), run.model.windows)
+    extrapolation = ev.extrapolation_summary(flags, int(moving.sum()))
+    warnings += _outside_warning(_outside(run, prep, ends[moving]))
     return {
         "run": str(run.paths.root), "data": drive.source, "windows": int(moving.sum()),
         "b_star_from_run": run.b_star,
         "rmse": {"proposed": ev.rmse(out["a_hat"][moving], y[moving]),
                  "structured_fir": ev.rmse(out["a_fir"][moving], y[moving])},
         "diagnostics": ev.port_diagnostics(run.model, prep, ends, out) | {"max_clamp": run.max_clamp},
+        "extrapolation": extrapolation,
         "truth": ev.truth_comparison(run.model, prep, ends[moving], {k: v[moving] for k, v in out.items()}, values),
         "warnings": warnings + list(drive.notes),
     }
@@ -68,6 +90,8 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
     warnings, flag = _gear_warnings(run, prep, ends)
     out = ev.outputs_at(run.model, prep, ends)
     F = forces(out, run.spec.mass)
+    outside = _outside(run, prep, ends)
+    warnings += _outside_warning(outside)
     table = pd.DataFrame({
         "time": prep.drive.frame["time"].to_numpy()[ends],
         "vel": prep.drive.column("vel")[ends],
@@ -75,6 +99,7 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
         "a_hat": out["a_hat"], "a_fir": out["a_fir"],
         **{f"F_{name}_N": getattr(F, name) for name in ("drive", "road", "brake", "grade", "residual")},
         "flag_unfitted_gear": flag.astype(int),
+        "flag_outside_training_range": outside.astype(int),
     })
     write_text(out_csv, table.to_csv(index=False, float_format="%.6g", lineterminator="\n"))
     return len(table), warnings

@@ -129,3 +129,63 @@ def unfitted_gears(prep: Prepared, ends: np.ndarray, fitted: Mapping[int, int], 
     g = np.rint(prep.drive.column("gear")[ends]).astype(int)
     weak = sorted(int(x) for x in set(g.tolist()) - {0} if fitted.get(int(x), 0) < min_windows)
     return {"gears": weak, "samples": int(np.isin(g, weak).sum())}
+
+
+def part_labels(prep: Prepared) -> np.ndarray:
+    """A label per sample naming the piece of the record it belongs to: its file when the loader
+    recorded one (column `file`), otherwise its segment."""
+    frame = prep.drive.frame
+    if "file" in frame.columns:
+        return frame["file"].astype(str).to_numpy()
+    return np.asarray([f"segment {int(s)}" for s in frame["segment"].to_numpy()], dtype=object)
+
+
+def downweighted_per_segment(prep: Prepared, ends: np.ndarray, weights: np.ndarray | None,
+                             threshold: float = 0.5) -> dict[str, dict[str, int]] | None:
+    """Robust stage 1: windows and downweighted windows (w < threshold) per file or segment."""
+    if weights is None:
+        return None
+    labels = part_labels(prep)[ends]
+    out: dict[str, dict[str, int]] = {}
+    for lab in dict.fromkeys(labels):
+        sel = labels == lab
+        out[str(lab)] = {"windows": int(sel.sum()), "downweighted": int(np.sum(weights[sel] < threshold)),
+                         "rejected": int(np.sum(weights[sel] == 0.0))}
+    return out
+
+
+GUARDED_INPUTS = ("vel", "trq", "brk", "grade")  # graph inputs whose training range the run stores
+
+
+def input_ranges(prep: Prepared, train: np.ndarray, names: list[str]) -> dict[str, list[float]]:
+    """[min, max] of each guarded graph input over the official training segment (every sample)."""
+    series = prep.series()
+    return {n: [float(np.min(series[n][train])), float(np.max(series[n][train]))]
+            for n in GUARDED_INPUTS if n in names and n in series and np.any(train)}
+
+
+def outside_range(prep: Prepared, ends: np.ndarray, ranges: Mapping[str, list[float]],
+                  windows: Mapping[str, int]) -> dict[str, np.ndarray]:
+    """Per input, True at the window ends whose window (the samples that input's graph window reads)
+    holds a value outside the training range: the model extrapolates there."""
+    series = prep.series()
+    out: dict[str, np.ndarray] = {}
+    for name, (lo, hi) in ranges.items():
+        if name not in series:
+            continue
+        x = series[name]
+        bad = ((x < lo) | (x > hi)).astype(np.int64)
+        csum = np.concatenate(([0], np.cumsum(bad)))
+        w = int(windows.get(name, 1))
+        first = np.maximum(ends - w + 1, 0)
+        out[name] = (csum[ends + 1] - csum[first]) > 0
+    return out
+
+
+def extrapolation_summary(flags: Mapping[str, np.ndarray], n: int) -> dict[str, Any]:
+    """Shares of windows outside the training range, per input and in any input."""
+    anyf = np.zeros(n, dtype=bool)
+    for f in flags.values():
+        anyf |= f
+    return {"share_outside": float(anyf.mean()) if n else 0.0, "windows_outside": int(anyf.sum()),
+            "share_outside_per_input": {k: float(f.mean()) if n else 0.0 for k, f in flags.items()}}

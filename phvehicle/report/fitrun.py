@@ -44,11 +44,18 @@ def stage1_block(result: FitResult) -> dict[str, Any] | None:
     s = result.stage1_final
     if s is None:
         return {"solver": "nnodely trainModel + projected Adam"}
-    return {"solver": "scipy.optimize.lsq_linear (bvls)", "rmse_fit": s.rmse_fit, "windows": s.n_windows,
+    solver = "scipy.optimize.lsq_linear (bvls)"
+    if s.robust is not None:
+        solver = f"iteratively reweighted scipy.optimize.lsq_linear (bvls), {s.robust['weight']} weights"
+    out = {"solver": solver, "rmse_fit": s.rmse_fit, "windows": s.n_windows,
             "condition_number": s.cond, "condition_number_with_ridge": s.cond_ridge,
             "lambda_fir": result.config.lambda_fir, "active_bounds": s.active_bounds,
             "gear_windows": {str(k): n for k, n in s.gear_windows.items()},
             "unidentified_gears": s.unidentified_gears, "status": s.solver}
+    if s.robust is not None:
+        out["robust"] = dict(s.robust)
+        out["robust"]["downweighted_per_segment"] = ev.downweighted_per_segment(result.prep, result.ends.train, s.weights)
+    return out
 
 
 def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], spec_text: str,
@@ -72,6 +79,9 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     diag["max_clamp"] = result.max_clamp
     free, v_free = ev.freerun_metrics(vm, prep, ev.longest_run(ends.val_all))
     truth = ev.truth_comparison(vm, prep, ends.val, out_val, result.values)
+    ranges = ev.input_ranges(prep, prep.splits.train, vm.input_names)
+    extrapolation = {"input_ranges": ranges,
+                     **ev.extrapolation_summary(ev.outside_range(prep, ends.val, ranges, vm.windows), len(ends.val))}
     weak = ev.unfitted_gears(prep, ends.val_all, result.gear_windows, MIN_GEAR_WINDOWS)
     warnings = list(result.warnings)
     if weak["gears"]:
@@ -108,13 +118,17 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
                           "window_inconsistency_mps2", "bias_true")},
         "selected_epoch": result.selected_epoch,
         "epochs_run_selection": result.history_select.epochs_run,
+        "monitor_loss_epoch0": result.monitor_loss_epoch0,
+        "residual_rejected": result.residual_rejected,
         "rmse_val": rmse_val,
         "rmse_train": rmse_tr,
         "parameters": parameters_block(result),
         "diagnostics": diag,
+        "extrapolation": extrapolation,
         "free_run": free,
         "stage1": stage1_block(result),
         "config": result.config.to_dict(),
+        "notes": list(result.notes),
         "warnings": warnings,
     }
     metrics["bias"]["b_star"] = metrics["bias"].pop("bias_b_star")
@@ -192,5 +206,6 @@ def _write_state(result: FitResult, paths: RunPaths, metrics: dict[str, Any]) ->
         "parameters": {k: np.asarray(v).tolist() for k, v in result.values.items()},
         "gear_windows": {str(k): n for k, n in result.gear_windows.items()},
         "min_gear_windows": MIN_GEAR_WINDOWS,
+        "input_ranges": metrics["extrapolation"]["input_ranges"],
         "data": metrics["data"],
     })

@@ -42,6 +42,9 @@ def load_run(root: str | Path) -> LoadedRun:
     if state.get("format") != "phvehicle-run-1":
         raise RunError(f"{paths.state}: unknown run format {state.get('format')!r}")
     spec = load_spec(paths.spec).with_mass(float(state["mass_kg"]))
+    if not spec.resolved:
+        raise RunError(f"{paths.spec}: keys {sorted(spec.auto)} are \"auto\"; a run stores its resolved spec "
+                       "(written by an older phvehicle? fit again)")
     template = build_vehicle(spec, state["scales"], seed=int(state.get("seed", 7)), with_losses=False)
     values = {k: np.asarray(v, dtype=np.float64) for k, v in state["parameters"].items()}
     unknown = set(values) - set(template.params)

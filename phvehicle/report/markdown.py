@@ -94,6 +94,12 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         f"| measured dH/dt vs port power, correlation | {_f(g.get('storage_rate_vs_port_power_corr'), '.4f')} | |",
         f"| largest clamp correction | {_f(g.get('max_clamp'), '.3g')} | ~0 when the solver respected the bounds |",
     ]
+    x = m.get("extrapolation") or {}
+    if x:
+        per = ", ".join(f"{k} {100 * v:.1f} %" for k, v in (x.get("share_outside_per_input") or {}).items())
+        lines += ["", f"Extrapolation guard: {100 * x.get('share_outside', 0.0):.1f} % of the validation windows "
+                  f"({x.get('windows_outside')}) read an input outside its training range ({per}); "
+                  "ranges: " + ", ".join(f"{k} [{lo:.4g}, {hi:.4g}]" for k, (lo, hi) in x.get("input_ranges", {}).items()) + "."]
     e = g.get("energy") or {}
     if e:
         lines += ["", "Energy over the longest validation stretch [kWh]: "
@@ -113,6 +119,8 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         for k in ("drive", "road", "brake", "grade"):
             if f"F_{k}_rmse_N" in truth:
                 lines.append(f"| F_{k} | {_f(truth[f'F_{k}_rmse_N'], '.1f')} |")
+    if m.get("notes"):
+        lines += ["", "## Model resolved from the data", ""] + [f"- {n}" for n in m["notes"]]
     if m.get("warnings"):
         lines += ["", "## Warnings", ""] + [f"- {w}" for w in m["warnings"]]
     lines += ["", "## Figures", ""]

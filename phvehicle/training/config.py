@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+
+STAGE1_SOLVERS = ("lsq", "huber", "tukey", "gradient")
 
 
 @dataclass(frozen=True)
@@ -10,13 +12,19 @@ class TrainConfig:
     """Every training option in one frozen place; the CLI only fills it in."""
 
     seed: int = 7
-    stage1: str = "lsq"  # "lsq" (eq. 41-42 by scipy lsq_linear) | "gradient" (nnodely + projected Adam)
+    # "lsq" (eq. 41-42 by scipy lsq_linear) | "huber" | "tukey" (the same, iteratively reweighted,
+    # training/robust.py) | "gradient" (nnodely + projected Adam)
+    stage1: str = "lsq"
     lambda_fir: float = 3e-5  # ridge weight of eq. (41)
     min_speed_mps: float = 1.0  # samples slower than this are left out of every fit
     # stage 2, eq. (46)
     lr: float = 2e-4
     weight_decay: float = 1e-5  # lambda_res, Adam's coupled L2
     batch: int = 4096
+    # short drives: the batch shrinks so that an epoch keeps the paper's 7 optimizer steps
+    # (32433 fit windows / 4096, Lancia benchmark); `for_windows` applies it
+    min_steps_per_epoch: int = 7
+    min_batch: int = 64
     clip_norm: float = 5.0
     lambda_delta: float = 5e-3
     max_epochs: int = 180
@@ -30,11 +38,17 @@ class TrainConfig:
     blackbox_lr: float = 1e-3
 
     def __post_init__(self) -> None:
-        if self.stage1 not in ("lsq", "gradient"):
-            raise ValueError(f"stage1 must be 'lsq' or 'gradient', got {self.stage1!r}")
+        if self.stage1 not in STAGE1_SOLVERS:
+            raise ValueError(f"stage1 must be one of {', '.join(STAGE1_SOLVERS)}, got {self.stage1!r}")
         for name in ("max_epochs", "batch", "gradient_epochs", "blackbox_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def for_windows(self, n_fit: int) -> "TrainConfig":
+        """This config with the stage-2 and black-box batch scaled to `n_fit` fit windows: at least
+        `min_steps_per_epoch` full batches per epoch (nnodely drops the last partial one), never above `batch`."""
+        batch = min(self.batch, max(self.min_batch, n_fit // max(self.min_steps_per_epoch, 1)))
+        return self if batch == self.batch else replace(self, batch=batch)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -21,9 +21,10 @@ from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.features import FeatureMap
 from phvehicle.models.postprocess import clamp_parameters
+from phvehicle.models.resolve import complete_drive, resolve_spec
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
-from phvehicle.training import checks, stage1, stage2
+from phvehicle.training import checks, robust, stage1, stage2
 from phvehicle.training.baselines import BlackboxResult, blackbox_job, run_blackbox
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_runs
@@ -65,6 +66,9 @@ class FitResult:
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     gear_windows: dict[int, int] = field(default_factory=dict)  # training windows per gear
+    notes: list[str] = field(default_factory=list)  # decisions worth knowing (the "auto" keys' resolution)
+    monitor_loss_epoch0: float | None = None  # the backbone alone on the monitor segment, a selection candidate
+    residual_rejected: bool = False  # epoch 0 won the selection: proposed = structured FIR
 
 
 def protocol_ends(prep: Prepared, history: int, min_speed: float) -> Ends:
@@ -82,10 +86,14 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
     """Backbone values on the given windows, by bounded least squares or by projected gradient."""
     series = prep.series()
     infos = {n: i for n, i in vm_template.params.items() if i.channel != "residual"}
+    gear = series["gear"][ends] if "gear" in series else None
+    regressors = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
     if cfg.stage1 == "lsq":
-        gear = series["gear"][ends] if "gear" in series else None
-        res = stage1.solve_lsq_blocks(lambda e: backbone_regressors(spec, prep.scales, series, e), ends,
-                                      prep.acc_bar[ends], infos, cfg.lambda_fir, gear, spec.drive.gears)
+        res = stage1.solve_lsq_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, gear, spec.drive.gears)
+        return res.values, res
+    if cfg.stage1 in robust.WEIGHTS:
+        res = robust.solve_irls_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, cfg.stage1,
+                                       gear, spec.drive.gears)
         return res.values, res
     vm = build_vehicle(spec, prep.scales, seed=cfg.seed)
     names = load_runs(vm.modely, series, ends, max(vm.windows.values()), "s1_")
@@ -96,8 +104,9 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
 
 @dataclass
 class _Setup:
-    """What every protocol step reads: the prepared drive, its windows and the early warnings."""
+    """What every protocol step reads: the resolved spec, the prepared drive, its windows and the early warnings."""
 
+    spec: ModelSpec
     prep: Prepared
     template: VehicleModel
     ends: Ends
@@ -105,11 +114,16 @@ class _Setup:
     warnings: list[str]
     gears: dict[int, int]
     timings: dict[str, float]
+    notes: list[str]
 
 
 def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
-    """Step 1: validate against the spec, preprocess, cut the protocol's windows, warn early."""
+    """Step 1: resolve the spec's "auto" keys from the data, validate against the spec, preprocess, cut the
+    protocol's windows, warn early."""
     t0 = time.perf_counter()
+    resolution = resolve_spec(spec, drive)
+    spec = resolution.spec
+    drive = complete_drive(spec, drive)
     check_drive(spec, drive)
     early = checks.fit_data_checks(drive, cfg, spec)
     prep = prepare(drive, spec.grade.smoothing_m)
@@ -118,7 +132,7 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     if min(len(ends.fit), len(ends.monitor), len(ends.val)) == 0:
         raise DataError(f"{drive.source}: no moving samples (v >= {cfg.min_speed_mps} m/s) in one of the fit, "
                         "monitor or validation segments")
-    warnings = list(prep.warnings) + list(drive.notes) + early
+    warnings = list(resolution.warnings) + list(prep.warnings) + list(drive.notes) + early
     series = prep.series()
     gears = stage1.gear_windows(series["gear"][ends.train], spec.drive.gears) if "gear" in series else {}
     weak = sorted(g for g, n in gears.items() if n < stage1.MIN_GEAR_WINDOWS)
@@ -127,7 +141,8 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
                         f"({', '.join(str(gears[g]) for g in weak)}): their kernels stay near zero (ridge) and are flagged")
     if drive.has("brk") and spec.brake.enabled and not np.any(drive.column("brk")[prep.splits.train] > 0):
         warnings.append("no braking in the training segment: the brake kernel is not identified (it stays 0)")
-    return _Setup(prep, template, ends, series, warnings, gears, {"load_preprocess": time.perf_counter() - t0})
+    return _Setup(spec, prep, template, ends, series, warnings, gears, {"load_preprocess": time.perf_counter() - t0},
+                  list(resolution.notes))
 
 
 def fit(drive: Drive, spec: ModelSpec, cfg: TrainConfig, *, log: Log | None = None,
@@ -141,6 +156,14 @@ def fit(drive: Drive, spec: ModelSpec, cfg: TrainConfig, *, log: Log | None = No
     """
     say = log or (lambda msg: None)
     s = _setup(drive, spec, cfg)
+    spec = s.spec
+    scaled = cfg.for_windows(len(s.ends.fit))
+    if scaled.batch != cfg.batch:
+        s.notes.append(f"batch {scaled.batch} instead of {cfg.batch}: {len(s.ends.fit)} fit windows, so that an epoch keeps "
+                       f"{cfg.min_steps_per_epoch} optimizer steps as in the paper (stage 2 and the black box)")
+        cfg = scaled
+    for note in s.notes:
+        say(note)
     say(f"preprocessed {drive.n} samples, {s.prep.splits.total_km:.1f} km; b* = {s.prep.bias.b_star:.5f} m/s^2; "
         f"windows fit/monitor/train/val = {len(s.ends.fit)}/{len(s.ends.monitor)}/{len(s.ends.train)}/{len(s.ends.val)}")
     jobs: list[ChildJob] = []
@@ -207,11 +230,17 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
         fit_set = stage2.residual_set(vm_fit, z(series, ends.fit), series, ends.fit)
         mon_set = stage2.residual_set(vm_fit, z(series, ends.monitor), series, ends.monitor)
         h_select, _ = stage2.train_residual(vm_fit, fit_set, mon_set, cfg.max_epochs, cfg, "select", progress)
-        selected = stage2.select_epoch(h_select)
+        epoch0 = stage2.backbone_loss(mon_set, prep.scales["s_a"])
+        selected = stage2.select_epoch(h_select, epoch0)
     else:
-        h_select, selected = History(), 0
+        h_select, selected, epoch0 = History(), 0, None
     t["epoch_selection"] = time.perf_counter() - t0
     say(f"selected epoch {selected} of {h_select.epochs_run} in {t['epoch_selection']:.1f} s")
+    rejected = z is not None and selected == 0
+    if rejected:
+        s.warnings.append("the residual was rejected: no stage-2 epoch beat the backbone alone (epoch 0) on the "
+                          "monitor segment, so the proposed model equals the structured FIR")
+        say(s.warnings[-1])
 
     t0 = time.perf_counter()
     h_final = History()
@@ -219,7 +248,7 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
         final_job.post("selected", selected)
         h_final, trained, t["final_residual"] = final_job.result()
         values.update(trained)
-    elif z is not None:
+    elif z is not None and selected > 0:
         say(f"final residual: a newly initialised network trained for the selected {selected} epochs on 0-36 km")
         h_final, trained = stage2.train_residual(vm, train_set, None, selected, cfg, "final", progress)
         values.update(trained)
@@ -230,4 +259,4 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     say(f"final residual ({selected} epochs on 0-{prep.splits.train_end_km:.1f} km) ready {t['final_wait']:.1f} s "
         "after the selection")
     return FitResult(spec, cfg, prep, ends, vm, values, selected, s1_select, s1_final, h_select, h_final,
-                     max(clamp_backbone, clamp_final), None, t, s.warnings, s.gears)
+                     max(clamp_backbone, clamp_final), None, t, s.warnings, s.gears, s.notes, epoch0, rejected)

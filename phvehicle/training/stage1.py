@@ -34,6 +34,8 @@ class Stage1Result:
     gear_windows: dict[int, int] = field(default_factory=dict)
     unidentified_gears: list[int] = field(default_factory=list)
     solver: dict[str, Any] = field(default_factory=dict)
+    weights: np.ndarray | None = None  # robust stage 1: the final IRLS weight of every window (None: plain LSQ)
+    robust: dict[str, Any] | None = None  # robust stage 1: scale, iterations, downweighted counts
 
 
 def gear_windows(gear: np.ndarray, gears: tuple[int, ...]) -> dict[int, int]:
@@ -45,9 +47,12 @@ def gear_windows(gear: np.ndarray, gears: tuple[int, ...]) -> dict[int, int]:
 BLOCK = 8192  # windows per block of regressors: memory O(BLOCK x p), independent of the drive length
 
 
-def _fold(r_aug: np.ndarray | None, phi: np.ndarray, y: np.ndarray, scale: float) -> np.ndarray:
-    """R of [R_aug; [Phi | y] * scale]: the R-only QR that accumulates [Phi | y] block by block."""
-    block = np.hstack([phi * scale, (y * scale)[:, None]])
+def _fold(r_aug: np.ndarray | None, phi: np.ndarray, y: np.ndarray, scale: float | np.ndarray) -> np.ndarray:
+    """R of [R_aug; [Phi | y] * scale]: the R-only QR that accumulates [Phi | y] block by block.
+    `scale` is one number or one per row (sqrt of the IRLS weights / sum of weights)."""
+    scale = np.asarray(scale, dtype=np.float64)
+    col = scale[:, None] if scale.ndim else scale
+    block = np.hstack([phi * col, (y * scale)[:, None]])
     return np.linalg.qr(block if r_aug is None else np.vstack([r_aug, block]), mode="r")
 
 

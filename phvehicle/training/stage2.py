@@ -68,7 +68,7 @@ def train_residual(vm: VehicleModel, train_set: ResidualSet, val_set: ResidualSe
     train_names = load_table(tr.modely, f"{stage}_train", train_set.columns())
     val_names = load_table(tr.modely, f"{stage}_monitor", val_set.columns()) if val_set is not None else None
     opt = ProjectedAdam(tr.params, clip_norm=cfg.clip_norm)
-    snapshots: list[dict[str, np.ndarray]] = []
+    snapshots: list[dict[str, np.ndarray]] = [tr.parameter_values()]  # [n] = the values after epoch n
 
     def after_epoch(done: int) -> bool:
         snapshots.append(tr.parameter_values())
@@ -85,9 +85,9 @@ def train_residual(vm: VehicleModel, train_set: ResidualSet, val_set: ResidualSe
     values = tr.parameter_values()
     if until is not None:
         n = until(True)
-        if n > hist.epochs_run or n < 1:
+        if n > hist.epochs_run or n < 0:
             raise RuntimeError(f"stage 2 ({stage}): {n} epochs requested, {hist.epochs_run} trained")
-        values = snapshots[n - 1]
+        values = snapshots[n]
         hist = History({k: v[:n] for k, v in hist.train.items()}, {k: v[:n] for k, v in hist.val.items()}, n)
     return hist, split_first_layer(values, layout, "res")
 
@@ -106,10 +106,21 @@ def final_residual_job(vm_args: tuple, train_set: ResidualSet, epochs: int, cfg:
     return hist, trained, time.perf_counter() - t0
 
 
-def select_epoch(history: History) -> int:
-    """The 1-based epoch with the lowest monitor loss of the acceleration term (section 4)."""
+def backbone_loss(data: ResidualSet, s_a: float) -> float:
+    """The monitor value of 'fit' at epoch 0: the zero-initialised residual (eq. 45) is the backbone alone,
+    so the loss is mean(((a_FIR - a_bar) / s_a)^2), in float32 as nnodely computes it."""
+    e = (data.a_fir.astype(np.float32) - data.target.astype(np.float32)) / np.float32(s_a)
+    return float(np.mean(e * e, dtype=np.float64))
+
+
+def select_epoch(history: History, epoch0: float | None = None) -> int:
+    """The epoch with the lowest monitor loss of the acceleration term (section 4), 1-based; with the
+    backbone's own loss `epoch0` as a candidate, 0 when no epoch beats it: the residual is rejected."""
     val = history.val.get("fit") or history.train.get("fit")
-    return int(np.argmin(val)) + 1
+    best = int(np.argmin(val))
+    if epoch0 is not None and epoch0 <= val[best]:
+        return 0
+    return best + 1
 
 
 def residual_values(vm: VehicleModel) -> dict[str, Any]:

@@ -1,0 +1,96 @@
+"""Resolve a model spec's "auto" keys from the channels a drive actually has.
+
+A key left at "auto" (the default of `[drive|road|brake|grade] enabled`, `[drive] gears`,
+`[grade] mode` and `[residual] features`) is decided here, once, before the graph is built:
+
+- no gear column: one drive kernel (`gears = [1]`, single speed), the gear taken as 1 throughout;
+  a gear column: one kernel per gear the drive uses;
+- no brake column: no brake channel (a warning: braking then has no dissipative channel);
+- no altitude: a flat road (a warning: the mean grade of the drive goes into the road load);
+- the residual reads only the features whose columns are present (`gear_onehot` only with gears).
+
+The run stores the resolved spec, so `evaluate`, `predict` and `export` rebuild exactly that model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from phvehicle.datasets.schema import DataError, Drive
+from phvehicle.models.spec import RESIDUAL_FEATURES, ModelSpec
+
+SINGLE_SPEED = (1,)
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """The resolved spec and what was decided: `notes` inform, `warnings` cost meaning or accuracy."""
+
+    spec: ModelSpec
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def gears_in(drive: Drive) -> tuple[int, ...]:
+    """The gears >= 1 a drive uses (0 is neutral)."""
+    g = np.rint(drive.column("gear")).astype(int)
+    return tuple(int(x) for x in np.unique(g) if x >= 1)
+
+
+def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
+    """Fill every "auto" key of `spec` from the columns of `drive` (explicit keys are kept as given)."""
+    auto, notes, warnings = spec.auto, [], []
+    drive_t, brake_t, grade_t, road_t, res_t = spec.drive, spec.brake, spec.grade, spec.road, spec.residual
+    has_gear = drive.has("gear")
+    if "drive.enabled" in auto:
+        drive_t = replace(drive_t, enabled=drive.has(spec.drive.input))
+    if "drive.gears" in auto and drive_t.enabled:
+        if has_gear:
+            used = gears_in(drive)
+            if not used:
+                raise DataError(f"{drive.source}: column 'gear' holds no gear >= 1 (0 is neutral): the drive "
+                                "channel has no engaged gear to learn; declare --columns gear=none for a single-speed car")
+            drive_t = replace(drive_t, gears=used)
+            notes.append(f"gears {list(used)} from the data's gear column: one drive kernel per gear")
+        else:
+            drive_t = replace(drive_t, gears=SINGLE_SPEED)
+            notes.append("no gear column: single-speed drive, one drive kernel (wd_g1), the gear taken as 1 throughout")
+    if "road.enabled" in auto:
+        road_t = replace(road_t, enabled=True)
+    if "brake.enabled" in auto:
+        brake_t = replace(brake_t, enabled=drive.has(spec.brake.input))
+        if not brake_t.enabled:
+            warnings.append("no brake column: the brake channel is off; braking the commands do not explain goes to "
+                            "the road load, the drive kernel and the bounded residual, so road load A and C may be biased")
+    if "grade.mode" in auto:
+        mode = "local_window" if not drive.has("alt") and drive.has_alt_window else "profile"
+        grade_t = replace(grade_t, mode=mode)
+    has_alt = drive.has("alt") if grade_t.mode == "profile" else drive.has_alt_window
+    if "grade.enabled" in auto:
+        grade_t = replace(grade_t, enabled=has_alt)
+        if not has_alt:
+            warnings.append("no altitude: a flat road is assumed (no grade term); the drive's mean grade goes into "
+                            "the road load A, and climbs and descents into the residual")
+    if "residual.features" in auto:
+        present = {"drive_history": drive.has(spec.drive.input), "drive_increments": drive.has(spec.drive.input),
+                   "brake_history": drive.has(spec.brake.input), "altitude": has_alt,
+                   "velocity_history": True, "velocity": True,
+                   "gear_onehot": has_gear and drive_t.enabled and len(drive_t.gears) > 1}
+        features = tuple(f for f in RESIDUAL_FEATURES if present[f])
+        res_t = replace(res_t, features=features)
+        dropped = [f for f in RESIDUAL_FEATURES if f not in features]
+        if dropped and spec.residual.enabled:
+            notes.append(f"residual features follow the data: {', '.join(features)} (no {', '.join(dropped)})")
+    out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=frozenset())
+    return Resolution(out, notes, warnings)
+
+
+def complete_drive(spec: ModelSpec, drive: Drive) -> Drive:
+    """The drive as a resolved single-speed spec reads it: without a gear column the gear is 1 throughout."""
+    if not (spec.drive.enabled and spec.drive.gears == SINGLE_SPEED) or drive.has("gear"):
+        return drive
+    frame = drive.frame.copy()
+    frame["gear"] = 1.0
+    return replace(drive, frame=frame, absent=drive.absent - {"gear"})

@@ -1,0 +1,107 @@
+"""Robust stage 1: iteratively reweighted bounded ridge least squares (an M-estimator on eq. 41-42).
+
+theta* = argmin (1 / sum w) sum_k w_k (Phi_k theta + fixed_k - a_bar_k)^2 + lambda_FIR ||theta||^2, bounds of
+eq. (42), with w_k = psi(r_k / sigma) / (r_k / sigma) recomputed from the residuals r_k of the previous
+solution and sigma = 1.4826 MAD(r) (a robust noise scale). Every iteration is the blocked-QR BVLS solve of
+`stage1` on rows scaled by sqrt(w_k). Weights (standard 95 %-Gaussian-efficiency constants):
+
+- Huber, c = 1.345: w = min(1, c / |u|); bounded influence, never zero.
+- Tukey bisquare, c = 4.685: w = (1 - (u / c)^2)^2 for |u| < c, else 0. Redescending: a deceleration the
+  observed channels cannot explain at all (an unlogged friction brake, a kerb) gets weight 0 and stops
+  biasing the road load. It starts from the converged Huber solution (IRLS for a redescending weight
+  needs a good start).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from phvehicle.models.channels import ParamInfo
+from phvehicle.training.regressors import Regression
+from phvehicle.training.stage1 import BLOCK, Stage1Result, _fold, _solve_reduced
+
+WEIGHTS = ("huber", "tukey")
+TUNING = {"huber": 1.345, "tukey": 4.685}
+MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian from its median absolute deviation
+MAX_ITER = 50
+TOL = 1e-6  # largest weight change that ends the iterations
+CACHE_BYTES = 256 * 2 ** 20  # regressor blocks are kept in memory below this size, rebuilt above it
+DOWNWEIGHTED = 0.5  # a window with w below this counts as downweighted in the report
+
+
+def weight(kind: str, u: np.ndarray) -> np.ndarray:
+    """IRLS weight of the standardised residuals u = r / sigma."""
+    c = TUNING[kind]
+    a = np.abs(u)
+    if kind == "huber":
+        return np.minimum(1.0, c / np.maximum(a, 1e-300))
+    return np.where(a < c, (1.0 - (u / c) ** 2) ** 2, 0.0)
+
+
+def robust_scale(r: np.ndarray) -> float:
+    """sigma = 1.4826 median |r - median r|, floored so that a perfect fit keeps finite weights."""
+    mad = float(np.median(np.abs(r - np.median(r)))) if r.size else 0.0
+    return max(MAD_TO_SIGMA * mad, 1e-9)
+
+
+def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
+                      infos: dict[str, ParamInfo], lam: float, kind: str, gear_at_ends: np.ndarray | None = None,
+                      gears: tuple[int, ...] = (), block: int = BLOCK) -> Stage1Result:
+    """Eq. (41)-(42) with robust weights (`kind` in WEIGHTS); `Stage1Result.weights` holds the final w_k
+    per window (in `ends` order), `robust` the scale, the iterations and how many windows were downweighted."""
+    if kind not in WEIGHTS:
+        raise ValueError(f"robust stage 1: weight must be one of {WEIGHTS}, got {kind!r}")
+    n = len(ends)
+    chunks = [slice(lo, lo + block) for lo in range(0, max(n, 1), block)]
+    p_guess = len(regressors(ends[:1]).phi[0]) if n else 0
+    cache: list[Regression] | None = [] if n * max(p_guess, 1) * 8 <= CACHE_BYTES else None
+
+    def phi(i: int) -> Regression:
+        if cache is not None and i < len(cache):
+            return cache[i]
+        reg = regressors(ends[chunks[i]])
+        if cache is not None:
+            cache.append(reg)
+        return reg
+
+    def solve(w: np.ndarray) -> tuple[Stage1Result, np.ndarray]:
+        scale = np.sqrt(w / max(float(w.sum()), 1e-300))
+        r_aug, reg = None, None
+        for i, sl in enumerate(chunks):
+            reg = phi(i)
+            r_aug = _fold(r_aug, reg.phi, target[sl] - reg.fixed, scale[sl])
+        res = _solve_reduced(r_aug, reg, n, infos, lam, gear_at_ends, gears)
+        theta = reg.pack(res.values)
+        r = np.empty(n)
+        for i, sl in enumerate(chunks):
+            reg_i = phi(i)
+            r[sl] = target[sl] - reg_i.fixed - reg_i.phi @ theta
+        return res, r
+
+    w = np.ones(n)
+    res, r = solve(w)
+    history: list[dict[str, float]] = []
+    for stage in (["huber"] if kind == "huber" else ["huber", "tukey"]):
+        for _ in range(MAX_ITER):
+            sigma = robust_scale(r)
+            w_new = weight(stage, r / sigma)
+            if not w_new.sum() > 0:
+                break
+            change = float(np.max(np.abs(w_new - w))) if n else 0.0
+            w = w_new
+            res, r = solve(w)
+            history.append({"weight": stage, "sigma": sigma, "max_weight_change": change})
+            if change < TOL:
+                break
+    res.weights = w
+    res.rmse_fit = float(np.sqrt(np.mean(r ** 2))) if n else 0.0
+    res.robust = {
+        "weight": kind, "tuning_constant": TUNING[kind], "scale_mps2": robust_scale(r),
+        "iterations": len(history), "windows": n,
+        "downweighted": int(np.sum(w < DOWNWEIGHTED)), "rejected": int(np.sum(w == 0.0)),
+        "effective_windows": float(w.sum()), "rmse_fit_weighted": float(np.sqrt(np.sum(w * r ** 2) / max(w.sum(), 1e-300))),
+        "mean_residual_downweighted_mps2": float(np.mean(r[w < DOWNWEIGHTED])) if np.any(w < DOWNWEIGHTED) else None,
+    }
+    return res

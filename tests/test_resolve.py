@@ -1,0 +1,88 @@
+"""The spec's "auto" keys follow the channels the data has; the run stores the resolved spec."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from phvehicle.cli import main
+from phvehicle.datasets.io import load_drive, parse_column_map
+from phvehicle.models.resolve import complete_drive, resolve_spec
+from phvehicle.models.spec import RESIDUAL_FEATURES, SpecError, check_drive, load_spec, spec_from_dict, spec_to_toml
+
+NO_GEAR_BRAKE_ALT = "gear=none,brk=none,alt=none"
+
+
+def test_auto_resolves_an_ev_log_without_gear_brake_or_altitude(short_drive_dir):
+    drive = load_drive(short_drive_dir / "drive.csv", parse_column_map(NO_GEAR_BRAKE_ALT))
+    r = resolve_spec(load_spec(), drive)
+    s = r.spec
+    assert s.resolved and s.drive.enabled and s.drive.gears == (1,)
+    assert not s.brake.enabled and not s.grade.enabled and s.road.enabled
+    assert s.residual.features == ("drive_history", "drive_increments", "velocity_history", "velocity")
+    assert any("single-speed" in n for n in r.notes)
+    assert any("no brake column" in w for w in r.warnings) and any("no altitude" in w for w in r.warnings)
+    full = complete_drive(s, drive)
+    assert full.has("gear") and np.all(full.column("gear") == 1.0) and not drive.has("gear")
+    check_drive(s, full)  # nothing missing
+
+
+def test_auto_with_every_column_is_the_papers_model(short_drive_dir):
+    drive = load_drive(short_drive_dir / "drive.csv")
+    s = resolve_spec(load_spec(), drive).spec
+    assert s.drive.gears == tuple(int(g) for g in np.unique(drive.column("gear")) if g >= 1)
+    assert s.brake.enabled and s.grade.enabled and s.grade.mode == "profile"
+    assert s.residual.features == RESIDUAL_FEATURES
+
+
+def test_explicit_keys_are_kept_and_checked(short_drive_dir):
+    drive = load_drive(short_drive_dir / "drive.csv", parse_column_map("gear=none"))
+    spec = spec_from_dict({"drive": {"gears": [1, 2]}, "brake": {"enabled": False}}, "two.toml")
+    s = resolve_spec(spec, drive).spec
+    assert s.drive.gears == (1, 2) and not s.brake.enabled
+    with pytest.raises(SpecError, match=r"column 'gear' needed by the drive channel of two.toml .*gears = \[1\]"):
+        check_drive(s, complete_drive(s, drive))
+    single = resolve_spec(spec_from_dict({"drive": {"gears": [1]}}), drive).spec
+    check_drive(single, complete_drive(single, drive))  # a single-speed spec needs no gear column
+
+
+def test_resolved_spec_round_trips_through_toml(short_drive_dir, tmp_path):
+    drive = load_drive(short_drive_dir / "drive.csv", parse_column_map("brk=none"))
+    s = resolve_spec(load_spec().with_mass(1440.0), drive).spec
+    path = tmp_path / "spec.toml"
+    path.write_text(spec_to_toml(s, "resolved"), encoding="utf-8")
+    back = load_spec(path)
+    assert back.resolved and back.replace(source=s.source) == s
+    assert load_spec().auto and not spec_from_dict({"drive": {"gears": "auto"}}).resolved
+    with pytest.raises(SpecError, match=r'\[grade\] enabled must be bool or "auto", got 1'):
+        spec_from_dict({"grade": {"enabled": 1}})
+
+
+def test_fit_without_spec_on_a_log_without_gear_and_brake(short_drive_dir, tmp_path):
+    """One command, no spec: the run stores the resolved spec; predict flags extrapolation."""
+    csv = tmp_path / "ev.csv"
+    frame = pd.read_csv(short_drive_dir / "drive.csv")
+    frame.drop(columns=[c for c in frame.columns if c.lower() in ("gear", "brk")]).to_csv(csv, index=False)
+    out = tmp_path / "run"
+    assert main(["fit", str(csv), "--columns", "gear=none,brk=none", "--out", str(out), "--quiet", "--no-blackbox"]) == 0
+    m = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    assert list(m["parameters"]["drive_kernels"]) == ["1"] and m["parameters"]["brake_kernel"] is None
+    assert any("single-speed" in n for n in m["notes"]) and any("no brake column" in w for w in m["warnings"])
+    spec = load_spec(out / "model" / "spec.toml")
+    assert spec.resolved and spec.drive.gears == (1,) and not spec.brake.enabled
+    x = m["extrapolation"]
+    assert set(x["input_ranges"]) == {"vel", "trq", "grade"} and 0.0 <= x["share_outside"] <= 1.0
+    v_lo, v_hi = x["input_ranges"]["vel"]
+    pred = tmp_path / "pred.csv"
+    fast = tmp_path / "fast.csv"
+    frame = pd.read_csv(csv)
+    frame["vel"] = frame["vel"] * 1.5  # faster than anything in training
+    frame.to_csv(fast, index=False)
+    assert main(["predict", str(out), str(fast), "--columns", "gear=none,brk=none", "--out", str(pred)]) == 0
+    p = pd.read_csv(pred)
+    assert set(p["flag_outside_training_range"].unique()) <= {0, 1}
+    fast_rows = p["vel"] > v_hi
+    assert fast_rows.any() and p.loc[fast_rows, "flag_outside_training_range"].eq(1).all()

@@ -1,0 +1,67 @@
+"""Robust stage 1 (IRLS over the bounded ridge LSQ), the epoch-0 candidate and the extrapolation guard."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from conftest import SCALES, random_params, random_series
+from phvehicle.models.evaluate import graph_windows, run_graph
+from phvehicle.models.spec import spec_from_dict
+from phvehicle.models.vehicle import build_vehicle
+from phvehicle.training import robust, stage1
+from phvehicle.training.nnfit import History
+from phvehicle.training.regressors import backbone_regressors
+from phvehicle.training.stage2 import ResidualSet, backbone_loss, select_epoch
+
+
+def _braking_unlogged(seed: int = 3, n: int = 6000, share: float = 0.12):
+    """A known backbone; on `share` of the windows a deceleration no channel explains (an unlogged
+    friction brake), in bursts of 40 windows, plus Gaussian noise."""
+    spec = spec_from_dict({"residual": {"enabled": False}, "drive": {"gears": [1, 2, 3, 4, 5, 6]}})
+    vm = build_vehicle(spec, SCALES)
+    truth = random_params(vm, seed)
+    truth["c0"] = np.array([0.15])
+    vm = build_vehicle(spec, SCALES, truth)
+    series = random_series(n, seed)
+    ends = np.arange(30, n)
+    a = run_graph(vm, graph_windows(vm, series, ends), float64=True)["a_fir"]
+    rng = np.random.default_rng(seed)
+    hit = np.zeros(ends.size, dtype=bool)
+    for start in rng.choice(ends.size - 40, size=int(share * ends.size / 40), replace=False):
+        hit[start:start + 40] = True
+    target = a + rng.normal(0, 0.05, a.size) - 1.5 * hit
+    return spec, vm, vm.parameter_values(), series, ends, target, hit
+
+
+def test_tukey_irls_removes_the_bias_of_unexplained_braking():
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged()
+    infos = vm.params
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    plain = stage1.solve_lsq_blocks(regs, ends, target, infos, 3e-5)
+    tukey = robust.solve_irls_blocks(regs, ends, target, infos, 3e-5, "tukey", block=1000)
+    huber = robust.solve_irls_blocks(regs, ends, target, infos, 3e-5, "huber")
+    c0 = truth["c0"][0]
+    err = {k: abs(r.values["c0"][0] - c0) for k, r in (("lsq", plain), ("huber", huber), ("tukey", tukey))}
+    assert err["lsq"] > 0.1  # the unexplained decelerations went into the road load
+    assert err["tukey"] < 0.01 and err["tukey"] < err["huber"] < err["lsq"] / 5, err
+    w = tukey.weights
+    assert w.shape == ends.shape and tukey.robust["rejected"] >= 0.9 * hit.sum()
+    assert np.mean(w[~hit] > 0.5) > 0.97  # the explained windows keep their weight
+    assert tukey.robust["downweighted"] == int(np.sum(w < 0.5)) and tukey.robust["mean_residual_downweighted_mps2"] < -1
+    assert all(tukey.values[k].min() >= 0 for k in ("c0", "c2", "wb"))
+
+
+def test_irls_without_outliers_equals_plain_lsq_closely():
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged(share=0.0)
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    plain = stage1.solve_lsq_blocks(regs, ends, target, vm.params, 3e-5)
+    tukey = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey")
+    assert abs(tukey.values["c0"][0] - plain.values["c0"][0]) < 0.01
+    assert tukey.robust["rejected"] < 0.002 * ends.size  # Gaussian noise beyond 4.685 sigma only
+
+
+def test_epoch_zero_is_a_candidate():
+    h = History(val={"fit": [0.9, 0.7, 0.8]})
+    assert select_epoch(h) == 2 and select_epoch(h, epoch0=0.75) == 2 and select_epoch(h, epoch0=0.6) == 0
+    data = ResidualSet(np.zeros((4, 1)), np.array([0.0, 1.0, 2.0, 3.0]), np.array([0.0, 1.0, 1.0, 1.0]))
+    assert abs(backbone_loss(data, 0.5) - (0 + 0 + 4 + 16) / 4) < 1e-6
