@@ -29,6 +29,20 @@ def _on_signal(signum: int, frame: Any) -> None:
     raise Interrupted(signal.Signals(signum).name)
 
 
+def _replicates(text: str) -> int:
+    n = int(text)
+    if n != 0 and n < 20:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or >= 20 replicates, got {text}")
+    return n
+
+
+def _positive(text: str) -> float:
+    x = float(text)
+    if not (x > 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return x
+
+
 def _data_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--columns", metavar="MAP", help="map contract names to your columns, e.g. vel=Speed,acc=accx,brk=none")
     p.add_argument("--drop-invalid", action="store_true", help="drop rows with NaN/inf (reported) instead of failing")
@@ -76,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
                         f"nnodely projected gradient (default {TrainConfig.stage1})")
     p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
+    p.add_argument("--bootstrap", type=_replicates, default=200, metavar="N",
+                   help="stage-1 block-bootstrap replicates for the intervals (default 200; 0 = off)")
+    p.add_argument("--block-km", type=_positive, default=1.0, metavar="KM",
+                   help="bootstrap block length in km of road (default 1.0, see docs/uncertainty.md)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     _data_options(p)
@@ -252,7 +270,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     spec = load_spec(spec_path)
     if args.mass is not None:
         spec = spec.with_mass(args.mass)
-    cfg = TrainConfig(seed=args.seed, stage1=args.stage1)
+    cfg = TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
+                      bootstrap_block_m=1000.0 * args.block_km)
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
                                       "stage1-gradient": cfg.gradient_epochs})

@@ -27,7 +27,7 @@ FENCE = re.compile(r"^```([^\n`]*)\n(.*?)^```[ \t]*$", re.M | re.S)
 # metrics.json sections whose keys must each be documented; dynamic keys (gear numbers) are not
 NESTED = ("data", "data.windows", "bias", "rmse_val", "rmse_train", "parameters", "parameters.normalisation",
           "diagnostics", "diagnostics.energy", "free_run", "stage1", "stage1.status", "config", "truth",
-          "timings_s")
+          "timings_s", "uncertainty", "uncertainty.method", "uncertainty.excitation")
 
 
 def _text(name: str) -> str:

@@ -14,7 +14,9 @@ from phvehicle.models.postprocess import storage
 from phvehicle.report import evaluation as ev
 from phvehicle.report.markdown import render_report
 from phvehicle.report.plotdata import PlotData
+from phvehicle.report.roadload_figure import point_from_metrics, write_road_load
 from phvehicle.report.run import RunPaths, write_json, write_text
+from phvehicle.training.identifiability import WIDTH_FRACTION
 from phvehicle.training.pipeline import FitResult
 from phvehicle.training.stage1 import MIN_GEAR_WINDOWS
 
@@ -56,6 +58,18 @@ def stage1_block(result: FitResult) -> dict[str, Any] | None:
         out["robust"] = dict(s.robust)
         out["robust"]["downweighted_per_segment"] = ev.downweighted_per_segment(result.prep, result.ends.train, s.weights)
     return out
+
+
+def uncertainty_block(result: FitResult) -> dict[str, Any]:
+    """Block-bootstrap intervals, 'not identified' flags with reasons, and the excitation beside them."""
+    u = result.uncertainty
+    if u is None:
+        why = ("switched off (bootstrap_replicates = 0)" if result.config.bootstrap_replicates == 0
+               else "not computed for --stage1 gradient")
+        return {"note": f"block bootstrap {why}", "stage2_residual": "no interval"}
+    return {"method": u.method, "intervals": {k: iv.to_dict() for k, iv in u.intervals.items()},
+            "not_identified": dict(u.flags), "width_fraction": WIDTH_FRACTION, "excitation": u.excitation,
+            "seconds": u.seconds, "stage2_residual": u.method["stage2_residual"]}
 
 
 def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], spec_text: str,
@@ -105,6 +119,10 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
 
     t0 = time.perf_counter()
     figures = _figures(result, paths, out_all, a_bb_all, v_free)
+    unc = uncertainty_block(result)
+    point = point_from_metrics(paths.root.name, {"uncertainty": unc, "truth": truth})
+    if point is not None:
+        figures["road_load"] = write_road_load([point], paths.figures / "road_load.png")
     _write_history(result, paths)
     t_report = time.perf_counter() - t0
 
@@ -127,6 +145,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         "extrapolation": extrapolation,
         "free_run": free,
         "stage1": stage1_block(result),
+        "uncertainty": unc,
         "config": result.config.to_dict(),
         "notes": list(result.notes),
         "warnings": warnings,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from phvehicle.report.uncertainty_md import uncertainty_section
+
 PUBLISHED = [
     ("Da Lio convolutive unstructured", 0.158),
     ("Da Lio convolutive structured", 0.105),
@@ -11,7 +13,9 @@ PUBLISHED = [
     ("Da Lio recurrent structured", 0.115),
 ]
 PAPER = [("Structured FIR baseline (paper)", 0.1087), ("Proposed model (paper)", 0.1029)]
-COASTDOWN_A = (100.0, 200.0)  # N, typical compact cars
+# typical passenger cars: A = M g f_r with M 1200-1800 kg and f_r 0.008-0.012 gives ~95-210 N; C = rho CdA / 2
+# with rho 1.2 kg/m^3 and CdA 0.6-0.8 m^2 gives 0.36-0.48 N/(m/s)^2 (sources in docs/uncertainty.md)
+COASTDOWN_A = (100.0, 200.0)  # N
 COASTDOWN_C = (0.35, 0.50)  # N/(m/s)^2
 
 FIGURES = [
@@ -22,6 +26,7 @@ FIGURES = [
     ("kernels", "Driveline FIR kernels per gear and the brake kernel"),
     ("velocity", "Speed from integrating predicted vs measured acceleration, and the free run"),
     ("training", "Training curves and the selected epoch"),
+    ("road_load", "Road load A and C with 95 % intervals against the typical coast-down range"),
 ]
 
 
@@ -79,6 +84,7 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
     if truth:
         lines.append(f"| A relative error vs truth | {_f(truth.get('road_load_A_rel_error'), '+.3f')} | |")
         lines.append(f"| C relative error vs truth | {_f(truth.get('road_load_C_rel_error'), '+.3f')} | |")
+    lines += uncertainty_section(m)
     g = m["diagnostics"]
     lines += [
         "",

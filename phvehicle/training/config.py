@@ -33,6 +33,9 @@ class TrainConfig:
     gradient_epochs: int = 300
     gradient_lr: float = 3e-3
     gradient_batch: int = 1024
+    # block bootstrap of stage 1 (issue 13); 0 replicates switches it off
+    bootstrap_replicates: int = 200
+    bootstrap_block_m: float = 1000.0  # >= the residual's correlation length (docs/uncertainty.md)
     # unstructured baseline
     blackbox_epochs: int = 180
     blackbox_lr: float = 1e-3
@@ -43,6 +46,10 @@ class TrainConfig:
         for name in ("max_epochs", "batch", "gradient_epochs", "blackbox_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.bootstrap_replicates < 0 or 0 < self.bootstrap_replicates < 20:
+            raise ValueError(f"bootstrap_replicates must be 0 (off) or >= 20, got {self.bootstrap_replicates}")
+        if not self.bootstrap_block_m > 0:
+            raise ValueError(f"bootstrap_block_m must be > 0, got {self.bootstrap_block_m}")
 
     def for_windows(self, n_fit: int) -> "TrainConfig":
         """This config with the stage-2 and black-box batch scaled to `n_fit` fit windows: at least

@@ -24,12 +24,13 @@ from phvehicle.models.postprocess import clamp_parameters
 from phvehicle.models.resolve import complete_drive, resolve_spec
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
-from phvehicle.training import checks, robust, stage1, stage2
+from phvehicle.training import checks, identifiability, robust, stage1, stage2
 from phvehicle.training.baselines import BlackboxResult, blackbox_job, run_blackbox
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_runs
 from phvehicle.training.parallel import ChildJob
 from phvehicle.training.regressors import backbone_regressors
+from phvehicle.training.uncertainty import Stage1Uncertainty, stage1_uncertainty
 
 Log = Callable[[str], None]
 
@@ -69,6 +70,7 @@ class FitResult:
     notes: list[str] = field(default_factory=list)  # decisions worth knowing (the "auto" keys' resolution)
     monitor_loss_epoch0: float | None = None  # the backbone alone on the monitor segment, a selection candidate
     residual_rejected: bool = False  # epoch 0 won the selection: proposed = structured FIR
+    uncertainty: Stage1Uncertainty | None = None  # block-bootstrap intervals of the final stage 1
 
 
 def protocol_ends(prep: Prepared, history: int, min_speed: float) -> Ends:
@@ -100,6 +102,22 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
     stage1.solve_gradient(vm, names, cfg, progress)
     values = {n: v for n, v in vm.parameter_values().items() if n in infos}
     return values, None
+
+
+def _uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig, vm_template: VehicleModel,
+                 values: dict[str, np.ndarray], s1: stage1.Stage1Result | None) -> Stage1Uncertainty | None:
+    """Block-bootstrap intervals of the final stage-1 fit (a robust one with its final weights), its
+    excitation and its 'not identified' flags; None for the gradient path or with 0 replicates."""
+    if s1 is None or cfg.bootstrap_replicates == 0:
+        return None
+    series = prep.series()
+    infos = {n: i for n, i in vm_template.params.items() if i.channel != "residual"}
+    u = stage1_uncertainty(spec, prep, ends, infos, cfg.lambda_fir, values,
+                           lambda e: backbone_regressors(spec, prep.scales, series, e),
+                           cfg.bootstrap_replicates, cfg.bootstrap_block_m, cfg.seed, s1.weights)
+    u.excitation = identifiability.excitation(prep, ends, spec.drive.gears)
+    u.flags = identifiability.flags(u.intervals, u.excitation)
+    return u
 
 
 @dataclass
@@ -246,6 +264,14 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     h_final = History()
     if final_job is not None:
         final_job.post("selected", selected)
+    # while the final residual finishes in its process: the bootstrap of the final stage 1
+    t1 = time.perf_counter()
+    unc = _uncertainty(spec, prep, ends.train, cfg, s.template, values_train, s1_final)
+    t["bootstrap"] = time.perf_counter() - t1
+    if unc is not None:
+        say(f"block bootstrap: {cfg.bootstrap_replicates} stage-1 replicates in {t['bootstrap']:.2f} s, "
+            f"{len(unc.flags)} parameter(s) not identified")
+    if final_job is not None:
         h_final, trained, t["final_residual"] = final_job.result()
         values.update(trained)
     elif z is not None and selected > 0:
@@ -258,5 +284,6 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     t.setdefault("final_residual", t["final_wait"])
     say(f"final residual ({selected} epochs on 0-{prep.splits.train_end_km:.1f} km) ready {t['final_wait']:.1f} s "
         "after the selection")
+    warnings = s.warnings + (list(unc.flags.values()) if unc is not None else [])
     return FitResult(spec, cfg, prep, ends, vm, values, selected, s1_select, s1_final, h_select, h_final,
-                     max(clamp_backbone, clamp_final), None, t, s.warnings, s.gears, s.notes, epoch0, rejected)
+                     max(clamp_backbone, clamp_final), None, t, warnings, s.gears, s.notes, epoch0, rejected, unc)

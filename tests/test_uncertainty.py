@@ -1,0 +1,153 @@
+"""Stage-1 block bootstrap: the solver, determinism, the intervals, the flags and the run outputs (issue 13)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from phvehicle.datasets.embedded import default_drive
+from phvehicle.datasets.preprocessing import prepare
+from phvehicle.datasets.schema import Drive
+from phvehicle.models.spec import load_spec
+from phvehicle.models.vehicle import build_vehicle
+from phvehicle.training import bootstrap as bs
+from phvehicle.training import identifiability, pipeline, stage1
+from phvehicle.training.config import TrainConfig
+from phvehicle.training.regressors import backbone_regressors
+from phvehicle.training.uncertainty import interval, payload_samples, stage1_uncertainty
+
+URBAN_MPS = 50.0 / 3.6  # the urban speed limit: a drive that never leaves town
+
+
+def city_only(drive: Drive, vmax: float) -> Drive:
+    """The drive with every stretch faster than `vmax` cut out; each cut starts a new segment and the
+    altitude is re-joined at the cut (the road on both sides is kept, no step is invented)."""
+    f = drive.frame
+    keep = f["vel"].to_numpy() <= vmax
+    seg = np.concatenate([[0], np.cumsum(np.diff(np.flatnonzero(keep)) > 1)])
+    g = f.loc[keep].copy()
+    starts = np.flatnonzero(np.diff(seg)) + 1
+    for col in ("alt", "true_alt"):
+        if col in g:
+            a = g[col].to_numpy().copy()
+            for s0 in starts:
+                a[s0:] -= a[s0] - a[s0 - 1]
+            g[col] = a
+    g["segment"] = seg
+    g["time"] = np.arange(len(g)) * drive.dt
+    return Drive(g.reset_index(drop=True), f"{drive.source} (v <= {vmax:.1f} m/s)", drive.format, drive.dt,
+                 drive.absent, None, drive.truth)
+
+
+def _stage1(drive: Drive, replicates: int = 200, seed: int = 7):
+    spec, cfg = load_spec(None), TrainConfig()
+    prep = prepare(drive, spec.grade.smoothing_m)
+    tpl = build_vehicle(spec, prep.scales, seed=cfg.seed)
+    ends = pipeline.protocol_ends(prep, max(tpl.windows.values()), cfg.min_speed_mps).train
+    series = prep.series()
+    infos = {n: i for n, i in tpl.params.items() if i.channel != "residual"}
+    regf = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
+    res = stage1.solve_lsq_blocks(regf, ends, prep.acc_bar[ends], infos, cfg.lambda_fir)
+    u = stage1_uncertainty(spec, prep, ends, infos, cfg.lambda_fir, res.values, regf, replicates=replicates, seed=seed)
+    exc = identifiability.excitation(prep, ends, spec.drive.gears)
+    return prep, ends, infos, regf, res, u, exc
+
+
+@pytest.fixture(scope="module")
+def default_fit():
+    return _stage1(default_drive())
+
+
+def test_schur_nnls_solver_matches_bvls_with_active_bounds():
+    rng = np.random.default_rng(3)
+    p, n = 30, 400
+    phi = rng.normal(size=(n, p))
+    y = phi @ np.concatenate([rng.normal(size=20), -np.abs(rng.normal(size=10))]) + rng.normal(0, 0.1, n)
+    lo, hi = np.full(p, -np.inf), np.full(p, np.inf)
+    lo[20:] = 0.0  # the true values there are negative: most bounds end up active
+    h, g = phi.T @ phi / n + 1e-4 * np.eye(p), phi.T @ y / n
+    chol = np.linalg.cholesky(h)
+    ref = lsq_linear(chol.T, np.linalg.solve(chol, g), bounds=(lo, hi), method="bvls", tol=1e-14).x
+    got = bs.solve_normal(h, g, lo, hi)
+    assert np.sum(got[20:] == 0.0) >= 3
+    np.testing.assert_allclose(got, ref, atol=1e-9)
+
+
+def test_every_cell_once_reproduces_stage1(default_fit):
+    prep, ends, infos, regf, res, _, _ = default_fit
+    cells = bs.make_cells(prep.s, [np.arange(prep.splits.train.size)[prep.splits.train]], ends, 1000.0)
+    pieces = bs.cell_pieces(regf, ends, prep.acc_bar[ends], cells.of_end, cells.n, infos)
+    theta = bs.full_theta(pieces, TrainConfig().lambda_fir)
+    ref = np.concatenate([np.ravel(res.values[n]) for n in pieces.blocks])
+    np.testing.assert_allclose(theta, ref, atol=1e-8)
+    assert cells.cell_m == 200.0 and 170 <= cells.n <= 190  # 36 km in 200 m cells
+
+
+def test_blocks_are_contiguous_and_deterministic(default_fit):
+    prep, ends, *_ = default_fit
+    cells = bs.make_cells(prep.s, [np.flatnonzero(prep.splits.train)], ends, 1000.0)
+    d1, d2 = bs.draw_blocks(cells, 50, 7), bs.draw_blocks(cells, 50, 7)
+    np.testing.assert_array_equal(d1, d2)
+    assert not np.array_equal(d1, bs.draw_blocks(cells, 50, 8))
+    assert d1.shape == (50, cells.n)
+    steps = np.diff(d1[:, : cells.per_block], axis=1) % cells.n  # inside a block: consecutive cells
+    assert np.all(steps == 1)
+
+
+def test_intervals_same_for_same_seed_and_cover_the_estimate(default_fit):
+    prep, ends, infos, regf, res, u, _ = default_fit
+    again = stage1_uncertainty(load_spec(None), prep, ends, infos, TrainConfig().lambda_fir, res.values, regf)
+    for name, iv in u.intervals.items():
+        assert again.intervals[name] == iv
+        assert iv.lo <= iv.value <= iv.hi, name
+        assert iv.se > 0, name
+    a = u.intervals["road_load_A_N"]
+    assert 0.5 * a.se * 2 * 1.96 < a.hi - a.lo < 2.0 * a.se * 2 * 1.96  # percentile width ~ 2 x 1.96 SE
+
+
+def test_default_drive_flags_nothing(default_fit):
+    *_, u, exc = default_fit
+    assert identifiability.flags(u.intervals, exc) == {}
+    truth = default_drive().truth
+    # the truth is inside on this seed (coverage over seeds: docs/uncertainty.md)
+    assert u.intervals["road_load_C_N_per_mps2"].lo <= truth["road_load_C_N_per_mps2"] <= u.intervals["road_load_C_N_per_mps2"].hi
+
+
+def test_city_only_drive_flags_c_with_its_reason():
+    *_, u, exc = _stage1(city_only(default_drive(), URBAN_MPS))
+    fl = identifiability.flags(u.intervals, exc)
+    assert "road_load_C_N_per_mps2" in fl
+    assert "0% of its training distance above 20 m/s" in fl["road_load_C_N_per_mps2"]
+    c = u.intervals["road_load_C_N_per_mps2"]
+    assert c.hi - c.lo > identifiability.WIDTH_FRACTION * c.value
+    assert exc["distance_share_above_20mps"] == 0.0 and exc["max_speed_mps"] <= URBAN_MPS
+
+
+def test_interval_and_payload_helpers():
+    rng = np.random.default_rng(0)
+    x = rng.normal(10.0, 2.0, 20000)
+    iv = interval(10.0, x, "kg")
+    assert abs(iv.se - 2.0) < 0.05 and abs(iv.lo - (10 - 1.96 * 2)) < 0.1 and abs(iv.hi - (10 + 1.96 * 2)) < 0.1
+    dm = payload_samples(np.array([1.0, 1500.0 / 1560.0]), 1500.0)
+    np.testing.assert_allclose(dm, [0.0, 60.0])
+
+
+def test_fit_run_reports_intervals_flags_and_figure(fitted_run):
+    m = json.loads((fitted_run / "metrics.json").read_text(encoding="utf-8"))
+    u = m["uncertainty"]
+    assert u["method"]["replicates"] == 200 and u["method"]["block_m"] == 1000.0
+    for key in ("road_load_A_N", "road_load_C_N_per_mps2", "c0", "c2", "brake_gain", "b_star", "drive_gain_g3"):
+        iv = u["intervals"][key]
+        assert iv["lo"] <= iv["value"] <= iv["hi"] and iv["se"] >= 0, key
+    assert u["stage2_residual"].startswith("no interval")
+    assert set(u["excitation"]) >= {"speed_distance_share", "command_per_gear", "braking_time_share"}
+    assert abs(sum(u["excitation"]["speed_distance_share"]) - 1.0) < 1e-9
+    for reason in u["not_identified"].values():
+        assert reason in m["warnings"]
+    report = (fitted_run / "report.md").read_text(encoding="utf-8")
+    assert "## Uncertainty (95 % block-bootstrap intervals)" in report and "figures/road_load.png" in report
+    assert (fitted_run / "figures" / "road_load.png").stat().st_size > 10000
+    assert m["timings_s"]["bootstrap"] > 0
