@@ -151,3 +151,27 @@ def test_fit_run_reports_intervals_flags_and_figure(fitted_run):
     assert "## Uncertainty (95 % block-bootstrap intervals)" in report and "figures/road_load.png" in report
     assert (fitted_run / "figures" / "road_load.png").stat().st_size > 10000
     assert m["timings_s"]["bootstrap"] > 0
+
+
+def test_robust_weights_are_carried_into_the_cell_sums(default_fit):
+    from phvehicle.training import robust
+
+    prep, ends, infos, regf, _, _, _ = default_fit
+    lam = TrainConfig().lambda_fir
+    res = robust.solve_irls_blocks(regf, ends, prep.acc_bar[ends], infos, lam, "huber")
+    assert np.any(res.weights < 1.0)
+    cells = bs.make_cells(prep.s, [np.flatnonzero(prep.splits.train)], ends, 1000.0)
+    pieces = bs.cell_pieces(regf, ends, prep.acc_bar[ends], cells.of_end, cells.n, infos, res.weights)
+    ref = np.concatenate([np.ravel(res.values[n]) for n in pieces.blocks])
+    np.testing.assert_allclose(bs.full_theta(pieces, lam), ref, atol=1e-8)
+
+
+def test_road_load_figure_takes_a_fleet(tmp_path):
+    from phvehicle.report.roadload_figure import RoadLoadPoint, write_road_load
+
+    points = [RoadLoadPoint(f"car {i}", 120 + 10 * i, 110 + 10 * i, 130 + 10 * i, 0.40, 0.37, 0.43 + 0.1 * i,
+                            flagged=i == 2) for i in range(3)]
+    path = write_road_load(points, tmp_path / "fleet.png")
+    assert path.stat().st_size > 10000
+    with pytest.raises(ValueError):
+        write_road_load([], tmp_path / "none.png")
