@@ -1,20 +1,23 @@
 """Coverage of the stage-1 block-bootstrap intervals on simulated drives (issue 13).
 
-For each seed a drive of the scenario is simulated, preprocessed and fitted by stage 1 on the
+For each seed (one car, its sensors) the scenario is simulated on --routes different routes (drives of
+50, 51, ... minutes: the same car on another road), each is preprocessed and fitted by stage 1 on its
 official training segment (0-36 km) exactly as `phvehicle fit` does (stage 2 does not change A or C),
-the bootstrap intervals are computed for each block length, and two targets are checked:
+and the bootstrap intervals (1 km blocks) are checked against two targets:
 
-- the simulator's true A and C (what the issue asks);
-- with --long-minutes, the *limit* of the same estimator for the same car: stage 1 on a drive of that
-  length (same seed, so the same car and sensors, on a longer route), fitted on all of it. Covering the
-  limit but not the truth means model bias (the structured backbone's A, C are effective values);
-  missing the limit as well means the intervals are too narrow (blocks too short).
+- `truth`: the simulator's true A and C (what the issue asks);
+- `route mean`: the mean of the same car's estimates over its other routes (leave one out), the
+  estimator's own limit for that car at this drive length. Covering it but not the truth means model
+  bias (the structured backbone's A and C are effective values); missing it as well means the
+  intervals are too narrow (blocks too short). The leave-one-out mean has its own error, so perfectly
+  calibrated intervals cover it in P(|Z| < 1.96 / sqrt(1 + 1/(R-1))) of the cases: 92 % for R = 5.
 
-Also printed: the mean error, its spread over seeds against the mean bootstrap standard error, the
-residual's autocorrelation over road distance (--acf) and the wall time of stage 1 and the bootstrap.
+Also printed: the spread of the estimates over one car's routes against the mean bootstrap SE (the
+calibration of the SE itself), the SE for other block lengths (--blocks, first route of each seed),
+the residual's autocorrelation over road distance, and the wall time of stage 1 and the bootstrap.
 
     PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/uncertainty_coverage.py \\
-        --seeds 1-20 --blocks 250,1000,4000 --long-minutes 300 --acf
+        --seeds 1-20 --routes 5 --blocks 250,500,1000,2000,4000
 
 Prints markdown tables; --json FILE writes one JSON object per seed.
 """
@@ -29,6 +32,7 @@ import numpy as np
 
 KEYS = (("A", "road_load_A_N", "N"), ("C", "road_load_C_N_per_mps2", "N/(m/s)^2"), ("b_star", "b_star", "m/s^2"))
 ACF_LAGS_M = (10, 20, 50, 100, 200, 500, 1000, 2000)
+FIELDS = ("value", "se", "lo", "hi")
 
 
 def seeds_arg(text: str) -> list[int]:
@@ -38,43 +42,36 @@ def seeds_arg(text: str) -> list[int]:
     return [int(x) for x in text.split(",")]
 
 
-def _simulate(seed: int, minutes: float, scenario: str | None):
+def simulated_drive(seed: int, minutes: float, scenario: str | None):
+    from phvehicle.datasets.schema import DT, Drive
     from phvehicle.datasets.simulator import simulate
 
-    return simulate(seed, minutes) if scenario is None else simulate(seed, minutes, scenario=scenario)
-
-
-def _drive(sim, train_all: bool = False):
-    from phvehicle.datasets.schema import DT, Drive
-
+    sim = simulate(seed, minutes) if scenario is None else simulate(seed, minutes, scenario=scenario)
     frame = sim.frame.copy()
     frame["segment"] = 0
-    split = len(frame) - 200 if train_all else None  # train on (nearly) all of it; 200 samples validate
-    return Drive(frame, f"simulated seed {sim.truth['seed']}", "generic", DT, official_split=split, truth=sim.truth)
+    return Drive(frame, f"simulated seed {seed}, {minutes:g} min", "generic", DT, truth=sim.truth)
 
 
-def _stage1(drive, spec):
-    """(prep, train ends, infos, regressors, stage-1 result) as `phvehicle fit` computes them."""
-    from phvehicle.datasets.preprocessing import prepare
-    from phvehicle.models.vehicle import build_vehicle
+def stage1_fit(drive):
+    """(setup, infos, regressors, stage-1 result, seconds) as `phvehicle fit` computes the final stage 1."""
+    from phvehicle.models.spec import load_spec
     from phvehicle.training import pipeline, stage1
     from phvehicle.training.config import TrainConfig
     from phvehicle.training.regressors import backbone_regressors
 
     cfg = TrainConfig()
-    prep = prepare(drive, spec.grade.smoothing_m)
-    tpl = build_vehicle(spec, prep.scales, seed=cfg.seed)
-    ends = pipeline.protocol_ends(prep, max(tpl.windows.values()), cfg.min_speed_mps).train
-    series = prep.series()
-    infos = {n: i for n, i in tpl.params.items() if i.channel != "residual"}
-    regf = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
+    spec = load_spec(None).with_mass(float(drive.truth["mass_kg"]))  # the user states the mass (--mass)
+    s = pipeline._setup(drive, spec, cfg)
+    ends = s.ends.train
+    infos = {n: i for n, i in s.template.params.items() if i.channel != "residual"}
+    regf = lambda e: backbone_regressors(s.spec, s.prep.scales, s.series, e)  # noqa: E731
     t0 = time.perf_counter()
-    res = stage1.solve_lsq_blocks(regf, ends, prep.acc_bar[ends], infos, cfg.lambda_fir)
-    return prep, ends, infos, regf, res, time.perf_counter() - t0
+    res = stage1.solve_lsq_blocks(regf, ends, s.prep.acc_bar[ends], infos, cfg.lambda_fir)
+    return s, infos, regf, res, time.perf_counter() - t0
 
 
 def residual_acf(prep, ends, regf, values, cell_m: float = 10.0) -> list[float]:
-    """Autocorrelation of the stage-1 residual (cell means over `cell_m` of road) at ACF_LAGS_M."""
+    """Autocorrelation of the stage-1 residual (means over `cell_m` of road) at ACF_LAGS_M."""
     reg = regf(ends)
     r = prep.acc_bar[ends] - reg.fixed - reg.phi @ reg.pack(values)
     idx = ((prep.s[ends] - prep.s[ends[0]]) // cell_m).astype(int)
@@ -89,73 +86,96 @@ def residual_acf(prep, ends, regf, values, cell_m: float = 10.0) -> list[float]:
     return out
 
 
-def one_seed(seed: int, args) -> dict:
-    from phvehicle.models.spec import load_spec
+def one_route(seed: int, minutes: float, args, blocks: list[float]) -> dict:
     from phvehicle.training import identifiability, uncertainty
 
-    sim = _simulate(seed, args.minutes, args.scenario)
-    spec = load_spec(None).with_mass(float(sim.truth["mass_kg"]))  # the user states the mass (--mass)
-    prep, ends, infos, regf, res, t_fit = _stage1(_drive(sim), spec)
-    out: dict = {"seed": seed, "mass_kg": spec.mass, "stage1_s": t_fit, "blocks": {},
-                 "truth": {"A": sim.truth["road_load_A_N"], "C": sim.truth["road_load_C_N_per_mps2"],
-                           "b_star": sim.truth.get("accel_bias_mps2")}}
-    for block_m in args.blocks:
-        u = uncertainty.stage1_uncertainty(spec, prep, ends, infos, 3e-5, res.values, regf,
+    drive = simulated_drive(seed, minutes, args.scenario)
+    s, infos, regf, res, t_fit = stage1_fit(drive)
+    ends = s.ends.train
+    out: dict = {"minutes": minutes, "stage1_s": t_fit, "blocks": {}}
+    for block_m in blocks:
+        u = uncertainty.stage1_uncertainty(s.spec, s.prep, ends, infos, 3e-5, res.values, regf,
                                            replicates=args.replicates, block_m=block_m, seed=7)
-        exc = identifiability.excitation(prep, ends, spec.drive.gears)
-        out["blocks"][str(block_m)] = {
-            "bootstrap_s": u.seconds, "flags": sorted(identifiability.flags(u.intervals, exc)),
-            **{k: {f: getattr(u.intervals[name], f) for f in ("value", "se", "lo", "hi")} for k, name, _ in KEYS}}
-    if args.acf:
-        out["acf"] = residual_acf(prep, ends, regf, res.values)
-    if args.long_minutes:
-        from phvehicle.report.evaluation import road_load_coefficients
-
-        lp, *_, lres, _ = _stage1(_drive(_simulate(seed, args.long_minutes, args.scenario), train_all=True), spec)
-        A, C = road_load_coefficients(lres.values, lp.scales, spec.mass)
-        out["limit"] = {"A": A, "C": C, "b_star": lp.bias.b_star, "km": float(lp.splits.train_end_km)}
+        exc = identifiability.excitation(s.prep, ends, s.spec.drive.gears)
+        out["blocks"][str(block_m)] = {"bootstrap_s": u.seconds, "flags": sorted(identifiability.flags(u.intervals, exc)),
+                                       **{k: {f: getattr(u.intervals[n], f) for f in FIELDS} for k, n, _ in KEYS}}
+    if len(blocks) > 1:
+        out["acf"] = residual_acf(s.prep, ends, regf, res.values)
     return out
 
 
+def one_seed(seed: int, args) -> dict:
+    routes = [one_route(seed, 50.0 + r, args, args.blocks if r == 0 else [1000.0]) for r in range(args.routes)]
+    truth = simulated_drive(seed, 1.0, args.scenario).truth
+    return {"seed": seed, "truth": {"A": truth["road_load_A_N"], "C": truth["road_load_C_N_per_mps2"],
+                                    "b_star": truth.get("accel_bias_mps2")}, "routes": routes}
+
+
+def _row(ivs: list[dict], targets: list[float]) -> tuple[float, int, float, float, float, float]:
+    err = np.array([iv["value"] - t for iv, t in zip(ivs, targets)])
+    se = np.array([iv["se"] for iv in ivs])
+    hit = [iv["lo"] <= t <= iv["hi"] for iv, t in zip(ivs, targets)]
+    return float(np.mean(hit)), int(sum(hit)), float(err.mean()), float(err.std(ddof=1)), float(se.mean()), \
+        float(np.mean(np.abs(err) / se))
+
+
 def tables(rows: list[dict]) -> str:
-    lines = ["| block | quantity | target | coverage of the 95 % interval | mean error | SD of error over seeds | "
-             "mean bootstrap SE | mean abs(error)/SE |", "|---|---|---|---|---|---|---|---|"]
-    for block in rows[0]["blocks"]:
+    lines = ["| quantity | target | intervals | coverage of the 95 % interval | mean error | SD of error | mean bootstrap SE | mean abs(error)/SE |",
+             "|---|---|---|---|---|---|---|---|"]
+    for key, _, unit in KEYS:
+        ivs, truth, mean = [], [], []
+        for r in rows:
+            if r["truth"].get(key) is None:
+                continue
+            one = [x["blocks"]["1000.0"][key] for x in r["routes"]]
+            ivs += one
+            truth += [r["truth"][key]] * len(one)
+            values = np.array([iv["value"] for iv in one])
+            if len(one) > 1:  # leave-one-out: the route's own estimate is not part of its target
+                mean += ((values.sum() - values) / (len(one) - 1)).tolist()
+        if not ivs:
+            continue
+        for name, tgt in (("truth", truth), ("route mean", mean)):
+            if name == "route mean" and len(rows[0]["routes"]) < 2:
+                continue
+            cov, hits, e, sd, se, z = _row(ivs, tgt)
+            lines.append(f"| {key} [{unit}] | {name} | {len(ivs)} | {cov:.0%} ({hits}/{len(ivs)}) | {e:+.4g} | {sd:.4g} | {se:.4g} | {z:.2f} |")
+    if len(rows[0]["routes"]) > 1:
+        lines += ["", "| quantity | SD of one car's estimates over its routes (RMS over cars) | mean bootstrap SE | ratio |",
+                  "|---|---|---|---|"]
+        for key, _, unit in KEYS[:2]:
+            sd = np.sqrt(np.mean([np.var([x["blocks"]["1000.0"][key]["value"] for x in r["routes"]], ddof=1) for r in rows]))
+            se = np.mean([x["blocks"]["1000.0"][key]["se"] for r in rows for x in r["routes"]])
+            lines.append(f"| {key} [{unit}] | {sd:.4g} | {se:.4g} | {se / sd:.2f} |")
+    first = [r["routes"][0] for r in rows]
+    if len(first[0]["blocks"]) > 1:
+        blocks = list(first[0]["blocks"])
+        lines += ["", "| block length | " + " | ".join(f"{float(b) / 1000:g} km" for b in blocks) + " |",
+                  "|---|" + "---|" * len(blocks)]
         for key, _, unit in KEYS:
-            for target in ("truth", "limit"):
-                pairs = [(r["blocks"][block][key], r[target][key]) for r in rows
-                         if target in r and r[target].get(key) is not None]
-                if not pairs:
-                    continue
-                err = np.array([iv["value"] - t for iv, t in pairs])
-                se = np.array([iv["se"] for iv, _ in pairs])
-                hit = [iv["lo"] <= t <= iv["hi"] for iv, t in pairs]
-                lines.append(f"| {float(block) / 1000:g} km | {key} [{unit}] | {target} | {np.mean(hit):.0%} "
-                             f"({sum(hit)}/{len(hit)}) | {err.mean():+.4g} | {err.std(ddof=1):.4g} | {se.mean():.4g} | "
-                             f"{np.mean(np.abs(err) / se):.2f} |")
-    if "acf" in rows[0]:
-        acf = np.array([r["acf"] for r in rows])
+            se = [np.mean([x["blocks"][b][key]["se"] for x in first]) for b in blocks]
+            lines.append(f"| mean SE of {key} [{unit}] | " + " | ".join(f"{v:.4g}" for v in se) + " |")
+        acf = np.array([x["acf"] for x in first])
         lines += ["", "| lag [m] | " + " | ".join(str(x) for x in ACF_LAGS_M) + " |", "|---|" + "---|" * len(ACF_LAGS_M),
                   "| residual ACF, mean over seeds | " + " | ".join(f"{x:.3f}" for x in acf.mean(axis=0)) + " |",
                   "| max over seeds | " + " | ".join(f"{x:.3f}" for x in acf.max(axis=0)) + " |"]
-    flags = [(r["seed"], b, v["flags"]) for r in rows for b, v in r["blocks"].items() if v["flags"]]
-    lines += ["", f"not-identified flags (seed, block, names): {flags or 'none'}"]
-    t1 = np.mean([r["stage1_s"] for r in rows])
-    tb = {b: np.mean([r["blocks"][b]["bootstrap_s"] for r in rows]) for b in rows[0]["blocks"]}
-    lines.append(f"mean wall time: stage 1 {t1:.2f} s; bootstrap " + ", ".join(f"{float(b) / 1000:g} km {t:.2f} s" for b, t in tb.items()))
+    flags = [(r["seed"], x["minutes"], x["blocks"]["1000.0"]["flags"]) for r in rows for x in r["routes"]
+             if x["blocks"]["1000.0"]["flags"]]
+    lines += ["", f"not-identified flags at 1 km (seed, minutes, names): {flags or 'none'}"]
+    t1 = np.mean([x["stage1_s"] for r in rows for x in r["routes"]])
+    tb = np.mean([x["blocks"]["1000.0"]["bootstrap_s"] for r in rows for x in r["routes"]])
+    lines.append(f"mean wall time: stage 1 {t1:.2f} s, bootstrap (200 replicates, 1 km) {tb:.2f} s")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=seeds_arg, default=seeds_arg("1-20"), help="e.g. 1-20 or 3,5,7 (default 1-20)")
-    ap.add_argument("--minutes", type=float, default=50.0, help="drive length (default 50, the default drive)")
-    ap.add_argument("--blocks", type=lambda t: [float(x) for x in t.split(",")], default=[1000.0],
-                    help="bootstrap block lengths in m, comma-separated (default 1000)")
+    ap.add_argument("--routes", type=int, default=5, help="routes per car: drives of 50, 51, ... minutes (default 5)")
+    ap.add_argument("--blocks", type=lambda t: sorted({float(x) for x in t.split(",")} | {1000.0}), default=[1000.0],
+                    help="block lengths in m for the SE-vs-block table, on each seed's first route (1000 always)")
     ap.add_argument("--replicates", type=int, default=200, help="bootstrap replicates (default 200)")
     ap.add_argument("--scenario", default=None, help="simulator scenario (default: the default drive's)")
-    ap.add_argument("--long-minutes", type=float, default=0.0, help="also fit the same car on a drive this long (the limit)")
-    ap.add_argument("--acf", action="store_true", help="also measure the residual's autocorrelation over distance")
     ap.add_argument("--json", default=None, help="write one JSON object per seed to this file")
     args = ap.parse_args(argv)
     from tqdm import tqdm

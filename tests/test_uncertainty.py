@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
 from phvehicle.datasets.embedded import default_drive
-from phvehicle.datasets.preprocessing import prepare
 from phvehicle.datasets.schema import Drive
 from phvehicle.models.spec import load_spec
-from phvehicle.models.vehicle import build_vehicle
 from phvehicle.training import bootstrap as bs
 from phvehicle.training import identifiability, pipeline, stage1
 from phvehicle.training.config import TrainConfig
@@ -43,17 +42,16 @@ def city_only(drive: Drive, vmax: float) -> Drive:
 
 
 def _stage1(drive: Drive, replicates: int = 200, seed: int = 7):
-    spec, cfg = load_spec(None), TrainConfig()
-    prep = prepare(drive, spec.grade.smoothing_m)
-    tpl = build_vehicle(spec, prep.scales, seed=cfg.seed)
-    ends = pipeline.protocol_ends(prep, max(tpl.windows.values()), cfg.min_speed_mps).train
-    series = prep.series()
-    infos = {n: i for n, i in tpl.params.items() if i.channel != "residual"}
-    regf = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
+    """The final stage 1 of `phvehicle fit` (resolved spec, protocol windows) and its bootstrap."""
+    cfg = TrainConfig()
+    s = pipeline._setup(drive, load_spec(None), cfg)
+    prep, ends = s.prep, s.ends.train
+    infos = {n: i for n, i in s.template.params.items() if i.channel != "residual"}
+    regf = lambda e: backbone_regressors(s.spec, prep.scales, s.series, e)  # noqa: E731
     res = stage1.solve_lsq_blocks(regf, ends, prep.acc_bar[ends], infos, cfg.lambda_fir)
-    u = stage1_uncertainty(spec, prep, ends, infos, cfg.lambda_fir, res.values, regf, replicates=replicates, seed=seed)
-    exc = identifiability.excitation(prep, ends, spec.drive.gears)
-    return prep, ends, infos, regf, res, u, exc
+    u = stage1_uncertainty(s.spec, prep, ends, infos, cfg.lambda_fir, res.values, regf, replicates=replicates, seed=seed)
+    exc = identifiability.excitation(prep, ends, s.spec.drive.gears)
+    return SimpleNamespace(spec=s.spec, prep=prep, ends=ends, infos=infos, regf=regf, res=res, u=u, exc=exc)
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +75,8 @@ def test_schur_nnls_solver_matches_bvls_with_active_bounds():
 
 
 def test_every_cell_once_reproduces_stage1(default_fit):
-    prep, ends, infos, regf, res, _, _ = default_fit
+    f = default_fit
+    prep, ends, infos, regf, res = f.prep, f.ends, f.infos, f.regf, f.res
     cells = bs.make_cells(prep.s, [np.arange(prep.splits.train.size)[prep.splits.train]], ends, 1000.0)
     pieces = bs.cell_pieces(regf, ends, prep.acc_bar[ends], cells.of_end, cells.n, infos)
     theta = bs.full_theta(pieces, TrainConfig().lambda_fir)
@@ -87,7 +86,7 @@ def test_every_cell_once_reproduces_stage1(default_fit):
 
 
 def test_blocks_are_contiguous_and_deterministic(default_fit):
-    prep, ends, *_ = default_fit
+    prep, ends = default_fit.prep, default_fit.ends
     cells = bs.make_cells(prep.s, [np.flatnonzero(prep.splits.train)], ends, 1000.0)
     d1, d2 = bs.draw_blocks(cells, 50, 7), bs.draw_blocks(cells, 50, 7)
     np.testing.assert_array_equal(d1, d2)
@@ -98,8 +97,9 @@ def test_blocks_are_contiguous_and_deterministic(default_fit):
 
 
 def test_intervals_same_for_same_seed_and_cover_the_estimate(default_fit):
-    prep, ends, infos, regf, res, u, _ = default_fit
-    again = stage1_uncertainty(load_spec(None), prep, ends, infos, TrainConfig().lambda_fir, res.values, regf)
+    f = default_fit
+    u = f.u
+    again = stage1_uncertainty(f.spec, f.prep, f.ends, f.infos, TrainConfig().lambda_fir, f.res.values, f.regf)
     for name, iv in u.intervals.items():
         assert again.intervals[name] == iv
         assert iv.lo <= iv.value <= iv.hi, name
@@ -109,7 +109,7 @@ def test_intervals_same_for_same_seed_and_cover_the_estimate(default_fit):
 
 
 def test_default_drive_flags_nothing(default_fit):
-    *_, u, exc = default_fit
+    u, exc = default_fit.u, default_fit.exc
     assert identifiability.flags(u.intervals, exc) == {}
     truth = default_drive().truth
     # the truth is inside on this seed (coverage over seeds: docs/uncertainty.md)
@@ -117,7 +117,8 @@ def test_default_drive_flags_nothing(default_fit):
 
 
 def test_city_only_drive_flags_c_with_its_reason():
-    *_, u, exc = _stage1(city_only(default_drive(), URBAN_MPS))
+    city = _stage1(city_only(default_drive(), URBAN_MPS))
+    u, exc = city.u, city.exc
     fl = identifiability.flags(u.intervals, exc)
     assert "road_load_C_N_per_mps2" in fl
     assert "0% of its training distance above 20 m/s" in fl["road_load_C_N_per_mps2"]
@@ -156,7 +157,7 @@ def test_fit_run_reports_intervals_flags_and_figure(fitted_run):
 def test_robust_weights_are_carried_into_the_cell_sums(default_fit):
     from phvehicle.training import robust
 
-    prep, ends, infos, regf, _, _, _ = default_fit
+    prep, ends, infos, regf = default_fit.prep, default_fit.ends, default_fit.infos, default_fit.regf
     lam = TrainConfig().lambda_fir
     res = robust.solve_irls_blocks(regf, ends, prep.acc_bar[ends], infos, lam, "huber")
     assert np.any(res.weights < 1.0)
