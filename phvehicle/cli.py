@@ -98,6 +98,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     _data_options(p)
 
+    p = sub.add_parser("fleet", help="identify many vehicles (one Dask task each) with payload per trip",
+                       description="Identify every vehicle of a manifest or folder on Dask distributed: a "
+                                   "LocalCluster by default, or an existing cluster with --scheduler. "
+                                   "See docs/fleet.md.")
+    p.add_argument("source", type=Path, metavar="MANIFEST|FOLDER",
+                   help="manifest CSV (vehicle,path[,mass_kg,columns,model,notes,reference]) or a folder "
+                        "with one sub-folder of trip CSVs per vehicle")
+    p.add_argument("--out", type=Path, required=True, help="fleet folder (tables, fleet.md, vehicles/<vehicle>/)")
+    p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: what the machine holds)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on an existing Dask cluster")
+    p.add_argument("--model", type=Path, help="model TOML for vehicles without their own (default: default.toml)")
+    p.add_argument("--mass", type=float, help="mass in kg for vehicles without a manifest mass_kg")
+    p.add_argument("--seed", type=int, default=7, help="random seed (default 7)")
+    p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
+    p.add_argument("--force", action="store_true", help="refit vehicles whose run folder is complete")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _data_options(p)
+
     p = sub.add_parser("evaluate", help="metrics and diagnostics of a trained run on new data",
                        description="Evaluate a run folder on a drive log (all moving samples).")
     p.add_argument("run", type=Path, help="run folder written by fit")
@@ -250,11 +268,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
     import torch
 
     from phvehicle.datasets.embedded import default_drive
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec, spec_to_toml
-    from phvehicle.report.fitrun import write_fit_run
-    from phvehicle.report.run import check_out_dir, staged_run
+    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+    from phvehicle.report.fitrun import fit_into_run
+    from phvehicle.report.run import check_out_dir
     from phvehicle.training.config import TrainConfig
-    from phvehicle.training.pipeline import fit
 
     t_start = time.perf_counter()
     threads = os.environ.get("PHVEHICLE_THREADS", "1")
@@ -275,18 +292,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
                                       "stage1-gradient": cfg.gradient_epochs})
-    with staged_run(out, args.force) as paths:
-        result = fit(drive, spec, cfg, log=progress.log, progress=progress.epoch, blackbox=not args.no_blackbox)
-        progress.log(f"writing run folder {out}")
-        data = {"file": drive.source if args.data is not None else "embedded synthetic benchmark (seed 7, 50 min)",
-                "format": drive.format, "samples": drive.n, "distance_km": result.prep.splits.total_km,
-                "fit_end_km": result.prep.splits.fit_end_km, "train_end_km": result.prep.splits.train_end_km,
-                "windows": {"fit": len(result.ends.fit), "monitor": len(result.ends.monitor),
-                            "train": len(result.ends.train), "val": len(result.ends.val)},
-                "min_speed_mps": cfg.min_speed_mps, "model_spec": str(spec_path), "mass_kg": spec.mass}
-        spec_text = spec_to_toml(result.spec, f"model spec resolved from {spec_path} for {data['file']}\n"
-                                 "\"auto\" keys decided by the data (docs/model.md)")
-        metrics = write_fit_run(result, paths, data=data, spec_text=spec_text, log=progress.log, t_start=t_start)
+    label = None if args.data is not None else "embedded synthetic benchmark (seed 7, 50 min)"
+    _, metrics = fit_into_run(drive, spec, spec_path, cfg, out, force=args.force, file_label=label,
+                              blackbox=not args.no_blackbox, log=progress.log, progress=progress.epoch,
+                              t_start=t_start)
     r = metrics["rmse_val"]
     progress.log(f"done in {metrics['timings_s']['total']:.1f} s: validation RMSE proposed {r['proposed']:.4f}, "
                  f"structured FIR {r['structured_fir']:.4f}"
@@ -305,6 +314,29 @@ def _fresh_run_dir() -> Path:
         i += 1
         out = base.with_name(f"{base.name}-{i}")
     return out
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    from phvehicle.fleet.run import run_fleet
+    from phvehicle.training.config import TrainConfig
+
+    if args.mass is not None and not 0 < args.mass <= 1e6:
+        raise ValueError(f"--mass must be in (0, 1e6] kg, got {args.mass}")
+    say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    summary = run_fleet(args.source, args.out, workers=args.workers, scheduler=args.scheduler, model=args.model,
+                        mass_kg=args.mass, columns=args.columns, config=TrainConfig(seed=args.seed),
+                        blackbox=not args.no_blackbox, drop_invalid=args.drop_invalid, resample=args.resample,
+                        force=args.force, quiet=args.quiet, log=say)
+    n, failed = len(summary.rows), summary.failed
+    say(f"{n - len(failed)} of {n} vehicles identified in {summary.seconds:.0f} s "
+        f"({len(summary.skipped)} complete earlier); tables in {summary.out}")
+    print(summary.out / "fleet.md")
+    if failed:
+        first = next(r for r in summary.rows if r["status"] != "ok")
+        print(f"phvehicle: error: {len(failed)} of {n} vehicles failed ({', '.join(failed)}); "
+              f"{first['vehicle']}: {first['error']}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -371,7 +403,7 @@ def _refuse_inside_run(out: Path, run: Path) -> None:
         raise RunError(f"{out}: --out points inside the run folder {root}; runs are never modified, choose a path outside it")
 
 
-COMMANDS = {"simulate": cmd_simulate, "inspect": cmd_inspect, "fit": cmd_fit, "evaluate": cmd_evaluate,
+COMMANDS = {"simulate": cmd_simulate, "inspect": cmd_inspect, "fit": cmd_fit, "fleet": cmd_fleet, "evaluate": cmd_evaluate,
             "predict": cmd_predict, "export": cmd_export}
 
 

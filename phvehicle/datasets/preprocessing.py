@@ -170,6 +170,17 @@ def grade_profile(s: np.ndarray, h: np.ndarray, v: np.ndarray, smoothing_m: floa
     return np.interp(s, centre, slope), np.interp(s, centre, smooth)
 
 
+def grade_by_segment(s: np.ndarray, h: np.ndarray, v: np.ndarray, segment: np.ndarray,
+                     smoothing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """`grade_profile` within each contiguous segment: the altitude of two files (trips on other
+    roads) or the two sides of dropped rows never meet in one smoothing window."""
+    grade, altitude = np.empty_like(s), np.empty_like(s)
+    bounds = np.flatnonzero(np.diff(segment)) + 1
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, s.size]):
+        grade[lo:hi], altitude[lo:hi] = grade_profile(s[lo:hi] - s[lo], h[lo:hi], v[lo:hi], smoothing_m)
+    return grade, altitude
+
+
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else 0.0
 
@@ -221,9 +232,9 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
         b_star = estimate_bias(a, v, dt, splits.train)
     acc_bar = a - b_star
     grade = altitude = None
-    if drive.has("alt"):
-        grade, altitude = grade_profile(s, drive.column("alt"), v, smoothing_m)
     seg = drive.frame["segment"].to_numpy()
+    if drive.has("alt"):
+        grade, altitude = grade_by_segment(s, drive.column("alt"), v, seg, smoothing_m)
     prepared = Prepared(
         drive=drive, s=s, grade=grade, altitude=altitude, acc_bar=acc_bar, splits=splits,
         bias=bias_report(a, v, dt, b_star),

@@ -11,13 +11,21 @@ import numpy as np
 from phvehicle.datasets.preprocessing import integrate, summary
 from phvehicle.models import export
 from phvehicle.models.postprocess import storage
+from phvehicle.models.spec import spec_to_toml
 from phvehicle.report import evaluation as ev
 from phvehicle.report.markdown import render_report
 from phvehicle.report.plotdata import PlotData
+<<<<<<< HEAD
 from phvehicle.report.roadload_figure import point_from_metrics, write_road_load
 from phvehicle.report.run import RunPaths, write_json, write_text
 from phvehicle.training.identifiability import WIDTH_FRACTION
 from phvehicle.training.pipeline import FitResult
+=======
+from phvehicle.report.run import RunPaths, staged_run, write_json, write_text
+from phvehicle.training.config import TrainConfig
+from phvehicle.training.nnfit import Progress
+from phvehicle.training.pipeline import FitResult, fit
+>>>>>>> 4342812 (phvehicle fleet: one Dask task per vehicle (LocalCluster or --scheduler), run folders as fit writes them, payload per trip from the drive gain, fleet tables/figures/fleet.md; grade profile per segment (trips on other roads never share a smoothing window))
 from phvehicle.training.stage1 import MIN_GEAR_WINDOWS
 
 Log = Callable[[str], None]
@@ -70,6 +78,33 @@ def uncertainty_block(result: FitResult) -> dict[str, Any]:
     return {"method": u.method, "intervals": {k: iv.to_dict() for k, iv in u.intervals.items()},
             "not_identified": dict(u.flags), "width_fraction": WIDTH_FRACTION, "excitation": u.excitation,
             "seconds": u.seconds, "stage2_residual": u.method["stage2_residual"]}
+
+
+def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: Path, *, force: bool = False,
+                 file_label: str | None = None, blackbox: bool = True, parallel: bool = True,
+                 log: Log | None = None, progress: Progress | None = None, t_start: float | None = None,
+                 before_publish: Callable[[FitResult, dict[str, Any]], None] | None = None
+                 ) -> tuple[FitResult, dict[str, Any]]:
+    """What `phvehicle fit` does after loading: identify `drive` and publish the run folder `out`
+    atomically (staged, `metrics.json` last). `before_publish(result, metrics)` runs inside the staging
+    step, so its own output and the run folder appear together or not at all."""
+    say = log or (lambda m: None)
+    t_start = time.perf_counter() if t_start is None else t_start
+    with staged_run(out, force) as paths:
+        result = fit(drive, spec, cfg, log=say, progress=progress, blackbox=blackbox, parallel=parallel)
+        say(f"writing run folder {out}")
+        data = {"file": file_label or drive.source, "format": drive.format, "samples": drive.n,
+                "distance_km": result.prep.splits.total_km,
+                "fit_end_km": result.prep.splits.fit_end_km, "train_end_km": result.prep.splits.train_end_km,
+                "windows": {"fit": len(result.ends.fit), "monitor": len(result.ends.monitor),
+                            "train": len(result.ends.train), "val": len(result.ends.val)},
+                "min_speed_mps": cfg.min_speed_mps, "model_spec": str(spec_path), "mass_kg": spec.mass}
+        spec_text = spec_to_toml(result.spec, f"model spec resolved from {spec_path} for {data['file']}\n"
+                                 "\"auto\" keys decided by the data (docs/model.md)")
+        metrics = write_fit_run(result, paths, data=data, spec_text=spec_text, log=say, t_start=t_start)
+        if before_publish is not None:
+            before_publish(result, metrics)
+    return result, metrics
 
 
 def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], spec_text: str,

@@ -1,0 +1,50 @@
+"""A vehicle's trips read into one drive, pooled as `phvehicle fit FOLDER` pools a folder's files."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from phvehicle.datasets.io import load_drive, parse_column_map
+from phvehicle.datasets.schema import DT, DataError, Drive
+from phvehicle.fleet.inputs import Vehicle
+
+
+@dataclass(frozen=True)
+class TripRange:
+    """Where one trip's samples sit in the pooled drive."""
+
+    file: str
+    start: int
+    stop: int
+    reference: bool
+
+
+def load_vehicle(vehicle: Vehicle, columns: str | None, *, drop_invalid: bool = False,
+                 resample: bool = False) -> tuple[Drive, list[TripRange]]:
+    """Every trip validated by the loader, then concatenated in order: segments numbered on, time
+    regenerated as k dt (the loader's folder rule), so a FOLDER vehicle reads exactly as `fit` reads it."""
+    colmap = parse_column_map(vehicle.columns or columns)
+    drives = [load_drive(t.path, colmap, drop_invalid=drop_invalid, resample=resample) for t in vehicle.trips]
+    first = drives[0]
+    for t, d in zip(vehicle.trips[1:], drives[1:]):
+        if d.format != first.format or list(d.frame.columns) != list(first.frame.columns):
+            raise DataError(f"{t.path}: columns {', '.join(d.frame.columns)} ({d.format}) differ from "
+                            f"{vehicle.trips[0].path}: {', '.join(first.frame.columns)} ({first.format}); "
+                            "the trips of one vehicle must share one layout")
+    frames, ranges, offset, start = [], [], 0, 0
+    for t, d in zip(vehicle.trips, drives):
+        f = d.frame.drop(columns="time")
+        frames.append(f.assign(segment=f["segment"] + offset))
+        offset = int(frames[-1]["segment"].iloc[-1]) + 1
+        ranges.append(TripRange(str(t.path), start, start + len(f), t.reference))
+        start += len(f)
+    frame = pd.concat(frames, ignore_index=True)
+    frame.insert(0, "time", np.arange(len(frame), dtype=np.float64) * DT)
+    source = str(vehicle.folder) if vehicle.folder is not None else (
+        str(vehicle.trips[0].path) if len(vehicle.trips) == 1 else f"{vehicle.name} ({len(vehicle.trips)} trips)")
+    drive = Drive(frame=frame, source=source, format=first.format, dt=first.dt, absent=first.absent,
+                  official_split=None, truth=first.truth, notes=[n for d in drives for n in d.notes])
+    return drive, ranges

@@ -1,0 +1,65 @@
+"""One row per vehicle for fleet.csv / fleet.parquet, read off the run's metrics.json."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+DIAGNOSTICS = ("dissipativity_violations", "power_identity_rms_error_W", "residual_power_rms_W",
+               "storage_rate_vs_port_power_corr", "max_clamp")
+
+
+def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any]) -> dict[str, Any]:
+    """vehicle, trips, km, status, A, C, per-gear static gains, RMSEs, diagnostics, uncertainties."""
+    p, r, d = metrics["parameters"], metrics["rmse_val"], metrics["diagnostics"]
+    scales = p["normalisation"]
+    row: dict[str, Any] = {
+        "vehicle": name, "trips": len(trips), "km": metrics["data"]["distance_km"], "status": "ok", "error": "",
+        "mass_kg": metrics["data"]["mass_kg"],
+        "A_N": p.get("road_load_A_N"), "C_N_per_mps2": p.get("road_load_C_N_per_mps2"),
+        "B_N_per_mps": p.get("road_load_B_N_per_mps"),
+    }
+    for gear, kernel in p.get("drive_kernels", {}).items():
+        # static gain of the gear's FIR in (m/s^2) per command unit: taps sum / trq_scale
+        row[f"drive_gain_g{gear}"] = float(np.sum(kernel)) / scales["trq_scale"]
+    row.update({"rmse_proposed": r.get("proposed"), "rmse_structured_fir": r.get("structured_fir"),
+                "rmse_blackbox": r.get("blackbox")})
+    row["b_star"] = metrics["bias"]["b_star"]
+    row["selected_epoch"] = metrics["selected_epoch"]
+    for key in DIAGNOSTICS:
+        row[key] = d.get(key)
+    row["free_run_vel_rmse_10s_mps"] = metrics["free_run"].get("vel_rmse_horizon_mps")
+    s1 = metrics.get("stage1") or {}
+    row["stage1_condition_number"] = s1.get("condition_number")
+    row["unidentified_gears"] = " ".join(str(g) for g in s1.get("unidentified_gears", []))
+    row.update(_uncertainties(metrics))
+    payload = [t["payload_kg"] for t in trips if t.get("payload_kg") is not None and np.isfinite(t["payload_kg"])]
+    row["payload_spread_kg"] = float(np.std(payload)) if len(payload) > 1 else None
+    row["warnings"] = len(metrics.get("warnings", []))
+    row["first_warning"] = (metrics.get("warnings") or [""])[0]
+    row["fit_seconds"] = metrics["timings_s"]["total"]
+    return row
+
+
+def _uncertainties(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Flat `<block>_<key>` columns of any interval numbers in metrics.json's "uncertainty" block."""
+    block = metrics.get("uncertainty")
+    out: dict[str, Any] = {}
+    if not isinstance(block, dict):
+        return out
+
+    def walk(prefix: str, obj: Any) -> None:
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                walk(f"{prefix}_{k}", v)
+        elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+            out[prefix] = obj
+        elif isinstance(obj, list) and len(obj) == 2 and all(isinstance(x, (int, float)) for x in obj):
+            out[f"{prefix}_lo"], out[f"{prefix}_hi"] = obj
+    walk("unc", block)
+    return out
+
+
+def error_row(name: str, trips: int, reason: str, status: str = "error") -> dict[str, Any]:
+    return {"vehicle": name, "trips": trips, "km": None, "status": status, "error": reason}

@@ -1,0 +1,142 @@
+"""One vehicle, one Dask task: load its trips, identify, publish its run folder and its rows.
+
+The task receives only its arguments (paths, options) and returns only the rows; the run folder is
+written by the worker into `<out>/vehicles/<vehicle>` exactly as `phvehicle fit` writes one (staged,
+renamed into place), and the rows into `<out>/.fleet/<vehicle>.json` inside the same staging step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from phvehicle.fleet.inputs import Vehicle
+from phvehicle.training.config import TrainConfig
+
+ROWS_DIR = ".fleet"
+
+
+@dataclass(frozen=True)
+class VehicleJob:
+    vehicle: Vehicle
+    out: str  # the fleet folder
+    columns: str | None
+    model: str | None
+    mass_kg: float | None
+    config: TrainConfig
+    blackbox: bool
+    drop_invalid: bool
+    resample: bool
+    force: bool
+    threads: int
+    children: bool | None  # in-fit child processes: None = where the worker process may start them
+    fingerprint: str
+
+
+def run_folder(out: str | Path, vehicle: str) -> Path:
+    return Path(out) / "vehicles" / vehicle
+
+
+def rows_file(out: str | Path, vehicle: str) -> Path:
+    return Path(out) / ROWS_DIR / f"{vehicle}.json"
+
+
+def fingerprint(job_fields: dict[str, Any], vehicle: Vehicle) -> str:
+    """What the vehicle's result depends on: options, spec text, trip files (path, size, mtime)."""
+    files = []
+    for t in vehicle.trips:
+        try:
+            st = os.stat(t.path)
+            files.append([str(t.path), st.st_size, st.st_mtime_ns, t.reference])
+        except OSError:
+            files.append([str(t.path), None, None, t.reference])
+    spec = vehicle.model or job_fields.get("model")
+    spec_text = Path(spec).read_text(encoding="utf-8") if spec and Path(spec).is_file() else None
+    blob = json.dumps({"options": job_fields, "files": files, "spec": spec_text,
+                       "vehicle": [vehicle.mass_kg, vehicle.columns, str(vehicle.model)]}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def completed(out: str | Path, vehicle: str, fp: str) -> dict[str, Any] | None:
+    """The stored rows of a complete vehicle (run folder published, rows of the same inputs), else None."""
+    from phvehicle.report.run import RunPaths
+
+    path = rows_file(out, vehicle)
+    if not RunPaths(run_folder(out, vehicle)).metrics.is_file() or not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return stored if stored.get("fingerprint") == fp else None
+
+
+def run_vehicle(job: VehicleJob) -> dict[str, Any]:
+    """Identify one vehicle; bad data gives status "error" with the one-line reason (never raises for it)."""
+    from phvehicle.fleet.rows import error_row
+
+    t0 = time.perf_counter()
+    name = job.vehicle.name
+    try:
+        return _identify(job, t0)
+    except (ValueError, OSError) as exc:  # DataError, RunError, spec errors: the vehicle's bad input
+        return {"row": error_row(name, len(job.vehicle.trips), _one_line(exc)), "trips": []}
+    except Exception as exc:  # noqa: BLE001 (an internal error stays this vehicle's; the fleet goes on)
+        return {"row": error_row(name, len(job.vehicle.trips), f"internal error: {type(exc).__name__}: {_one_line(exc)}"),
+                "trips": []}
+
+
+def _identify(job: VehicleJob, t0: float) -> dict[str, Any]:
+    import torch
+
+    from phvehicle.atomic import write_text_atomic
+    from phvehicle.fleet.loading import load_vehicle
+    from phvehicle.fleet.rows import vehicle_row
+    from phvehicle.fleet.trips import trip_rows
+    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+    from phvehicle.report.fitrun import fit_into_run
+    from phvehicle.report.run import clean
+
+    v = job.vehicle
+    done = completed(job.out, v.name, job.fingerprint)
+    if done is not None:  # a retry after the worker died between publishing and returning: idempotent
+        return done
+    torch.set_num_threads(job.threads)
+    spec_path = v.model or (Path(job.model) if job.model else DEFAULT_SPEC)
+    spec = load_spec(spec_path)
+    mass = v.mass_kg if v.mass_kg is not None else job.mass_kg
+    if mass is not None:
+        spec = spec.with_mass(mass)
+    drive, ranges = load_vehicle(v, job.columns, drop_invalid=job.drop_invalid, resample=job.resample)
+    children = job.children
+    if children is None:
+        children = not multiprocessing.current_process().daemon
+    out: dict[str, Any] = {}
+
+    def rows(result: Any, metrics: dict[str, Any]) -> None:
+        trips = trip_rows(result, ranges, v.name)
+        row = vehicle_row(v.name, trips, metrics)
+        row["in_fit_children"] = bool(children)
+        out.update(clean({"row": row, "trips": trips, "fingerprint": job.fingerprint}))
+        write_text_atomic(rows_file(job.out, v.name), json.dumps(out, allow_nan=False) + "\n")
+
+    fit_into_run(drive, spec, spec_path, job.config, run_folder(job.out, v.name), force=job.force,
+                 blackbox=job.blackbox, parallel=children, t_start=t0, before_publish=rows)
+    out["row"]["task_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def job_options(job_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The options part of the fingerprint (JSON-able)."""
+    cfg = job_kwargs["config"]
+    return {k: (asdict(cfg) if k == "config" else v) for k, v in job_kwargs.items()}

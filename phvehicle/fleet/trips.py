@@ -1,0 +1,76 @@
+"""One row per trip: distance, b*, payload Delta m, validation RMSE, share outside the training range."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from phvehicle.datasets.preprocessing import estimate_bias
+from phvehicle.datasets.windows import valid_ends
+from phvehicle.fleet.loading import TripRange
+from phvehicle.fleet.payload import TripGain, payloads, trip_gain
+from phvehicle.report import evaluation as ev
+from phvehicle.training.pipeline import FitResult
+
+RANGE_INPUTS = ("vel", "trq", "brk")  # the command and state inputs whose training range a trip can leave
+
+
+def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[dict[str, Any]]:
+    """Per-trip rows of `trips.csv` for a fitted vehicle (pooled model, each trip on its own)."""
+    prep, vm = result.prep, result.model
+    drive = prep.drive
+    v, a = drive.column("vel"), drive.column("acc")
+    seg = drive.frame["segment"].to_numpy()
+    moving = v >= result.config.min_speed_mps
+    ends = valid_ends(seg, result.ends.history, moving)
+    out = ev.outputs_at(vm, prep, ends)
+    c0 = float(np.ravel(result.values.get("c0", [0.0]))[0])
+    lo, hi = _training_range(result)
+    gains: list[TripGain] = []
+    rows = []
+    for t in trips:
+        pick = (ends >= t.start) & (ends < t.stop)
+        sub = {k: np.asarray(x)[pick] for k, x in out.items()}
+        e = ends[pick]
+        gains.append(trip_gain(sub, prep.acc_bar[e], c0))
+        val = prep.splits.val[e]
+        inside = np.arange(t.start, t.stop)
+        trip_moving = inside[moving[inside]]
+        rows.append({
+            "vehicle": vehicle,
+            "file": t.file,
+            "km": float(prep.s[t.stop - 1] - prep.s[t.start]) / 1000.0,
+            "samples": t.stop - t.start,
+            "b_star": estimate_bias(a[t.start:t.stop], v[t.start:t.stop], drive.dt, np.ones(t.stop - t.start, bool)),
+            "reference": t.reference,
+            "rmse_val": ev.rmse(sub["a_hat"][val], prep.acc_bar[e][val]) if val.any() else None,
+            "val_windows": int(val.sum()),
+            "rmse_all": ev.rmse(sub["a_hat"], prep.acc_bar[e]),
+            "outside_training_range": _outside(result, trip_moving, lo, hi),
+        })
+    dm, dm_sd, label = payloads(gains, [t.reference for t in trips], result.spec.mass)
+    for row, g, d, s in zip(rows, gains, dm, dm_sd):
+        row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_sd": g.gain_sd, "payload_kg": d,
+                    "payload_sd_kg": s, "payload_reference": label})
+    return rows
+
+
+def _training_range(result: FitResult) -> tuple[dict[str, float], dict[str, float]]:
+    series = result.prep.series()
+    idx = result.ends.train
+    lo = {n: float(np.min(series[n][idx])) for n in RANGE_INPUTS if n in series and idx.size}
+    hi = {n: float(np.max(series[n][idx])) for n in RANGE_INPUTS if n in series and idx.size}
+    return lo, hi
+
+
+def _outside(result: FitResult, idx: np.ndarray, lo: dict[str, float], hi: dict[str, float]) -> float | None:
+    """Share of the trip's moving samples where any input lies outside its range on the training windows."""
+    if idx.size == 0 or not lo:
+        return None
+    series = result.prep.series()
+    out = np.zeros(idx.size, dtype=bool)
+    for name in lo:
+        x = series[name][idx]
+        out |= (x < lo[name]) | (x > hi[name])
+    return float(out.mean())
