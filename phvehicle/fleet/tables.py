@@ -22,9 +22,9 @@ def write_tables(out: Path, vehicles: list[dict[str, Any]], trips: list[dict[str
     fleet, trip_table = frame(vehicles), frame(trips)
     paths = {"fleet_csv": out / "fleet.csv", "fleet_parquet": out / "fleet.parquet", "trips_csv": out / "trips.csv"}
     with atomic_open(paths["fleet_csv"]) as fh:
-        fleet.to_csv(fh, index=False, float_format="%.6g")
+        fleet.to_csv(fh, index=False, float_format="%.10g")
     with atomic_open(paths["fleet_parquet"], "wb") as fh:
         fleet.convert_dtypes().to_parquet(fh, index=False, engine="pyarrow")
     with atomic_open(paths["trips_csv"]) as fh:
-        trip_table.to_csv(fh, index=False, float_format="%.6g")
+        trip_table.to_csv(fh, index=False, float_format="%.10g")
     return paths

@@ -11,6 +11,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import socket
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -123,6 +124,7 @@ def _identify(job: VehicleJob, t0: float) -> dict[str, Any]:
         trips = trip_rows(result, ranges, v.name)
         row = vehicle_row(v.name, trips, metrics)
         row["in_fit_children"] = bool(children)
+        row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
         out.update(clean({"row": row, "trips": trips, "fingerprint": job.fingerprint}))
         write_text_atomic(rows_file(job.out, v.name), json.dumps(out, allow_nan=False) + "\n")
 

@@ -1,0 +1,188 @@
+"""The fleet job on a real LocalCluster (2 process workers), real files, no mocks.
+
+Three simulated vehicles x two 3-minute trips with known payload, plus one vehicle with a broken file.
+Training is shortened with TrainConfig's epoch knobs; everything else is the default protocol.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import psutil
+import pytest
+
+from conftest import REPO
+from fleetsim import write_fleet
+from phvehicle.datasets.io import load_drive
+from phvehicle.fleet.run import run_fleet
+from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+from phvehicle.report.fitrun import fit_into_run
+from phvehicle.training.config import TrainConfig
+
+PAYLOADS = {"car_a": [0.0, 150.0], "car_b": [0.0, 80.0], "car_c": [120.0, 0.0]}
+CFG = TrainConfig(max_epochs=12, patience=6, blackbox_epochs=6)
+PAYLOAD_TOLERANCE_KG = 50.0  # the issue's target on a ~1500 kg car
+
+
+@pytest.fixture(scope="module")
+def fleet_dir(tmp_path_factory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp("fleet_data")
+    truth = write_fleet(root / "folder", PAYLOADS, minutes=3.0)
+    return root, truth
+
+
+@pytest.fixture(scope="module")
+def folder_run(fleet_dir, tmp_path_factory):
+    root, _ = fleet_dir
+    out = tmp_path_factory.mktemp("fleet_out") / "f"
+    summary = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
+    return out, summary
+
+
+def _comparable(run: Path) -> dict:
+    m = json.loads((run / "metrics.json").read_text())
+    m.pop("timings_s")
+    return m
+
+
+def test_every_vehicle_identified_and_tables_written(folder_run):
+    out, summary = folder_run
+    fleet = pd.read_csv(out / "fleet.csv")
+    assert list(fleet["vehicle"]) == list(PAYLOADS) and set(fleet["status"]) == {"ok"}
+    assert (fleet["trips"] == 2).all() and (fleet["km"] > 5).all()
+    assert fleet["A_N"].between(50, 400).all() and fleet["C_N_per_mps2"].between(0.1, 0.8).all()
+    assert {f"drive_gain_g{g}" for g in range(1, 7)} <= set(fleet.columns)
+    parquet = pd.read_parquet(out / "fleet.parquet")
+    assert list(parquet["vehicle"]) == list(fleet["vehicle"])
+    assert parquet["A_N"].tolist() == pytest.approx(fleet["A_N"].tolist(), rel=1e-5)
+    trips = pd.read_csv(out / "trips.csv")
+    assert len(trips) == 6 and trips["b_star"].notna().all() and trips["payload_kg"].notna().all()
+    assert trips["outside_training_range"].between(0, 1).all()
+    md = (out / "fleet.md").read_text()
+    assert "figures/road_load.png" in md and "figures/payload.png" in md
+    assert (out / "figures" / "road_load.png").stat().st_size > 10_000
+    for v in PAYLOADS:
+        assert (out / "vehicles" / v / "metrics.json").is_file()
+    assert not [p for p in (out / "vehicles").iterdir() if p.name.startswith(".")]
+
+
+def test_results_identical_to_sequential_fit(folder_run, fleet_dir, tmp_path):
+    """Each vehicle's run folder equals `phvehicle fit FOLDER/<vehicle>` (the CLI's own code path,
+    with its in-fit child processes), timings aside."""
+    out, _ = folder_run
+    root, _ = fleet_dir
+    for v in PAYLOADS:
+        seq = tmp_path / v
+        fit_into_run(load_drive(root / "folder" / v), load_spec(DEFAULT_SPEC), DEFAULT_SPEC, CFG, seq)
+        fleet_run = out / "vehicles" / v
+        assert _comparable(fleet_run) == _comparable(seq)
+        for rel in ("model/state.json", "training_history.csv"):  # every parameter, every epoch's losses
+            assert (fleet_run / rel).read_bytes() == (seq / rel).read_bytes(), rel
+        assert sorted(p.name for p in (fleet_run / "figures").iterdir()) == sorted(p.name for p in (seq / "figures").iterdir())
+
+
+def test_rerun_skips_complete_vehicles(folder_run, fleet_dir):
+    out, first = folder_run
+    root, _ = fleet_dir
+    before = {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS}
+    t0 = time.perf_counter()
+    again = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
+    assert again.skipped == sorted(PAYLOADS) and time.perf_counter() - t0 < 20
+    assert {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS} == before
+    assert pd.read_csv(out / "fleet.csv")["A_N"].tolist() == pytest.approx([r["A_N"] for r in first.rows], rel=1e-9)
+
+
+def _broken_copy(src: Path, dst: Path) -> None:
+    lines = src.read_text().splitlines()
+    fields = lines[300].split(",")
+    fields[1] = "fast"  # text in vel, line 301
+    lines[300] = ",".join(fields)
+    dst.write_text("\n".join(lines) + "\n")
+
+
+def test_manifest_payload_broken_file_and_killed_worker(fleet_dir, folder_run, tmp_path):
+    """A manifest run with reference trips: a worker SIGKILLed in the middle of a vehicle is retried and
+    the vehicle's result is the one of the undisturbed run; the broken vehicle gets one error row; the
+    payload per trip is within +-50 kg of the truth."""
+    root, truth = fleet_dir
+    folder_out, _ = folder_run
+    bad = root / "bad"
+    bad.mkdir(exist_ok=True)
+    _broken_copy(root / "folder" / "car_a" / "trip01.csv", bad / "trip01.csv")
+    lines = ["vehicle,path,mass_kg,reference,notes"]
+    for v, loads in PAYLOADS.items():
+        for k, load in enumerate(loads):
+            lines.append(f"{v},folder/{v}/trip{k + 1:02d}.csv,1500,{int(load == 0)},payload {load:g} kg")
+    lines.append("car_bad,bad/trip01.csv,1500,1,")
+    manifest = root / "manifest.csv"
+    manifest.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "m"
+    killed: list[tuple[str, int]] = []
+
+    def kill_one() -> None:  # the staging folder's name carries the pid of the worker writing it
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and not killed:
+            for p in (out / "vehicles").glob(".*.staging-*") if (out / "vehicles").is_dir() else []:
+                name, pid = p.name[1:].split(".staging-")[0], int(p.name.split(".staging-")[1].split("-")[0])
+                time.sleep(1.0)  # well inside the fit
+                os.kill(pid, signal.SIGKILL)
+                killed.append((name, pid))
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_one, daemon=True)
+    killer.start()
+    summary = run_fleet(manifest, out, workers=2, config=CFG, quiet=True)
+    killer.join(1)
+    assert killed, "no vehicle was seen in the middle of its fit"
+    rows = {r["vehicle"]: r for r in summary.rows}
+    assert [r["status"] for r in summary.rows] == ["ok", "ok", "ok", "error"]
+    err = rows["car_bad"]["error"]
+    assert "trip01.csv" in err and "'vel'" in err and "line(s) 301" in err and "\n" not in err
+    victim, pid = killed[0]
+    assert rows[victim]["status"] == "ok" and not rows[victim]["worker"].endswith(f":{pid}")
+    for v in PAYLOADS:  # the retried vehicle (and every other) equals the undisturbed FOLDER run
+        a, b = _comparable(out / "vehicles" / v), _comparable(folder_out / "vehicles" / v)
+        a["data"].pop("file"), b["data"].pop("file")
+        assert a == b, v
+    assert not [p for p in (out / "vehicles").iterdir() if p.name.startswith(".")]
+    assert not (out / "vehicles" / "car_bad").exists()
+    trips = pd.read_csv(out / "trips.csv")
+    assert len(trips) == 6
+    for _, t in trips.iterrows():
+        true = truth[t["vehicle"]]["trips"][Path(t["file"]).name]
+        assert abs(t["payload_kg"] - true) <= PAYLOAD_TOLERANCE_KG, (t["vehicle"], t["file"], t["payload_kg"], true)
+        assert t["payload_sd_kg"] < PAYLOAD_TOLERANCE_KG
+
+
+def test_sigint_stops_the_fleet_cleanly(fleet_dir, tmp_path):
+    """SIGINT in the middle: exit 130, no staging folder, no half-written vehicle, no worker left."""
+    root, _ = fleet_dir
+    out = tmp_path / "i"
+    env = dict(os.environ, PYTHONPATH=str(REPO), PHVEHICLE_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "phvehicle.cli", "fleet", str(root / "folder"), "--out", str(out),
+                             "--workers", "2", "--quiet"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    workers: set[int] = set()
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and not list((out / "vehicles").glob(".*.staging-*")):
+        time.sleep(0.2)
+    time.sleep(1.0)
+    workers = {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
+    assert workers
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err.strip().splitlines()[-1]
+    time.sleep(1.0)
+    assert not [pid for pid in workers if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE]
+    left = list((out / "vehicles").iterdir())
+    assert all(not p.name.startswith(".") and (p / "metrics.json").is_file() for p in left)
