@@ -13,7 +13,7 @@ from phvehicle.cli import main
 
 
 @pytest.mark.parametrize("argv", [[], ["simulate"], ["inspect"], ["model"], ["model", "show"], ["fit"],
-                                  ["evaluate"], ["predict"], ["export"]])
+                                  ["fleet"], ["evaluate"], ["predict"], ["export"]])
 def test_every_command_has_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main([*argv, "--help"])

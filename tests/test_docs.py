@@ -165,7 +165,7 @@ def _resolve(module: str, attr: str) -> bool:
     return True
 
 
-@pytest.mark.parametrize("page", ["equations.md", "model.md", "diagnostics.md"])
+@pytest.mark.parametrize("page", ["equations.md", "model.md", "diagnostics.md", "fleet.md"])
 def test_code_references_resolve(page):
     text, modules = _text(page), _modules()
     metrics_keys = _backticked(_text("diagnostics.md"))

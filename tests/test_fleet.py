@@ -98,6 +98,15 @@ def test_rerun_skips_complete_vehicles(folder_run, fleet_dir):
     assert again.skipped == sorted(PAYLOADS) and time.perf_counter() - t0 < 20
     assert {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS} == before
     assert pd.read_csv(out / "fleet.csv")["A_N"].tolist() == pytest.approx([r["A_N"] for r in first.rows], rel=1e-9)
+    trip = root / "folder" / "car_b" / "trip02.csv"  # changed inputs: never overwritten without --force
+    st = trip.stat()
+    os.utime(trip, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    try:
+        changed = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
+    finally:
+        os.utime(trip, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert [r["status"] for r in changed.rows] == ["ok", "error", "ok"] and "--force" in changed.rows[1]["error"]
+    assert (out / "vehicles" / "car_b" / "metrics.json").stat().st_mtime_ns == before["car_b"]
 
 
 def _broken_copy(src: Path, dst: Path) -> None:
@@ -186,3 +195,40 @@ def test_sigint_stops_the_fleet_cleanly(fleet_dir, tmp_path):
     assert not [pid for pid in workers if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE]
     left = list((out / "vehicles").iterdir())
     assert all(not p.name.startswith(".") and (p / "metrics.json").is_file() for p in left)
+
+
+def test_external_cluster_by_address(fleet_dir, folder_run, tmp_path):
+    """`--scheduler` against `dask scheduler` + `dask worker` processes (loopback): the worker imports
+    phvehicle like a user's install, and the result equals the LocalCluster's."""
+    root, _ = fleet_dir
+    folder_out, _ = folder_run
+    manifest = tmp_path / "one.csv"
+    manifest.write_text("vehicle,path\n" + "".join(f"car_a,{root}/folder/car_a/trip{k:02d}.csv\n" for k in (1, 2)))
+    dask = Path(sys.executable).with_name("dask")
+    env = dict(os.environ, PYTHONPATH=str(REPO), PHVEHICLE_THREADS="1", OMP_NUM_THREADS="1")
+    port = 18786 + os.getpid() % 1000
+    procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        procs.append(subprocess.Popen([str(dask), "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "1",
+                                       "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+
+        with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
+            c.wait_for_workers(1, timeout=120)
+        s = run_fleet(manifest, tmp_path / "ext", scheduler=f"tcp://127.0.0.1:{port}", config=CFG, quiet=True)
+    finally:
+        for p in reversed(procs):
+            p.send_signal(signal.SIGINT)
+        for p in reversed(procs):
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    row = s.rows[0]
+    assert row["status"] == "ok" and row["in_fit_children"] is False  # dask worker processes are daemonic
+    assert int(row["worker"].rsplit(":", 1)[1]) != os.getpid()
+    a, b = _comparable(tmp_path / "ext" / "vehicles" / "car_a"), _comparable(folder_out / "vehicles" / "car_a")
+    a["data"].pop("file"), b["data"].pop("file")
+    assert a == b

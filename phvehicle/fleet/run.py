@@ -14,6 +14,7 @@ from typing import Any, Callable, Iterator
 from phvehicle.fleet import engine
 from phvehicle.fleet.inputs import read_inputs
 from phvehicle.fleet.progress import FleetProgress
+from phvehicle.fleet.rows import error_row
 from phvehicle.fleet.task import ROWS_DIR, VehicleJob, completed, fingerprint, job_options, run_folder
 from phvehicle.report.run import RunError, check_out_dir
 from phvehicle.training.config import TrainConfig
@@ -61,6 +62,7 @@ def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler:
     with _locked(out):
         _remove_stale_staging(out)
         stored: dict[str, dict[str, Any]] = {}
+        changed: dict[str, dict[str, Any]] = {}
         jobs: list[VehicleJob] = []
         threads = int(os.environ.get("PHVEHICLE_THREADS", "1"))
         for v in vehicles:
@@ -69,9 +71,14 @@ def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler:
             if done is not None:
                 stored[v.name] = done
                 continue
+            if not force and run_folder(out, v.name).exists():
+                reason = (f"{run_folder(out, v.name)}: a run folder of other inputs (or an unfinished fleet) "
+                          "exists; use --force to refit the vehicle")
+                changed[v.name] = {"row": error_row(v.name, len(v.trips), reason), "trips": []}
+                continue
             jobs.append(VehicleJob(vehicle=v, out=str(out), force=force, threads=threads,
                                    children=children if not scheduler else None, fingerprint=fp, **options))
-        results: dict[str, dict[str, Any]] = dict(stored)
+        results: dict[str, dict[str, Any]] = {**stored, **changed}
         n_workers = None if scheduler else (workers or engine.default_workers(len(jobs)))
         if stored:
             say(f"{len(stored)} vehicle(s) complete in {out / 'vehicles'}: skipped (use --force to refit them)")

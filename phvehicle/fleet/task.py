@@ -59,7 +59,9 @@ def fingerprint(job_fields: dict[str, Any], vehicle: Vehicle) -> str:
             files.append([str(t.path), None, None, t.reference])
     spec = vehicle.model or job_fields.get("model")
     spec_text = Path(spec).read_text(encoding="utf-8") if spec and Path(spec).is_file() else None
-    blob = json.dumps({"options": job_fields, "files": files, "spec": spec_text,
+    import phvehicle
+
+    blob = json.dumps({"version": phvehicle.__version__, "options": job_fields, "files": files, "spec": spec_text,
                        "vehicle": [vehicle.mass_kg, vehicle.columns, str(vehicle.model)]}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -15,17 +15,14 @@ from phvehicle.models.spec import spec_to_toml
 from phvehicle.report import evaluation as ev
 from phvehicle.report.markdown import render_report
 from phvehicle.report.plotdata import PlotData
-<<<<<<< HEAD
 from phvehicle.report.roadload_figure import point_from_metrics, write_road_load
 from phvehicle.report.run import RunPaths, write_json, write_text
 from phvehicle.training.identifiability import WIDTH_FRACTION
 from phvehicle.training.pipeline import FitResult
-=======
-from phvehicle.report.run import RunPaths, staged_run, write_json, write_text
+from phvehicle.report.run import staged_run
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.nnfit import Progress
-from phvehicle.training.pipeline import FitResult, fit
->>>>>>> 4342812 (phvehicle fleet: one Dask task per vehicle (LocalCluster or --scheduler), run folders as fit writes them, payload per trip from the drive gain, fleet tables/figures/fleet.md; grade profile per segment (trips on other roads never share a smoothing window))
+from phvehicle.training.pipeline import fit
 from phvehicle.training.stage1 import MIN_GEAR_WINDOWS
 
 Log = Callable[[str], None]
