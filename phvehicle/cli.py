@@ -49,9 +49,30 @@ def _data_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resample", action="store_true", help="resample a log that is not at 20 Hz onto a 20 Hz grid")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _training_options(p: argparse.ArgumentParser) -> None:
+    """The protocol options `fit` and `fleet` share (TrainConfig fields)."""
     from phvehicle.training.config import STAGE1_SOLVERS, TrainConfig
 
+    p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
+    p.add_argument("--stage1", choices=list(STAGE1_SOLVERS), default=TrainConfig.stage1,
+                   help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
+                        "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
+                        f"nnodely projected gradient (default {TrainConfig.stage1})")
+    p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
+    p.add_argument("--bootstrap", type=_replicates, default=200, metavar="N",
+                   help="stage-1 block-bootstrap replicates for the intervals (default 200; 0 = off)")
+    p.add_argument("--block-km", type=_positive, default=1.0, metavar="KM",
+                   help="bootstrap block length in km of road (default 1.0, see docs/uncertainty.md)")
+
+
+def _train_config(args: argparse.Namespace) -> Any:
+    from phvehicle.training.config import TrainConfig
+
+    return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
+                       bootstrap_block_m=1000.0 * args.block_km)
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="phvehicle", description=(
         "Port-Hamiltonian-inspired identification of longitudinal vehicle dynamics from drive logs."))
     parser.add_argument("--version", action="version", version=f"phvehicle {_version()}")
@@ -84,16 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, help="model TOML (default: the packaged default.toml)")
     p.add_argument("--mass", type=float, help="vehicle mass in kg (overrides [vehicle] mass_kg)")
     p.add_argument("--out", type=Path, help="run folder (default: runs/<timestamp>)")
-    p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
-    p.add_argument("--stage1", choices=list(STAGE1_SOLVERS), default=TrainConfig.stage1,
-                   help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
-                        "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
-                        f"nnodely projected gradient (default {TrainConfig.stage1})")
-    p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
-    p.add_argument("--bootstrap", type=_replicates, default=200, metavar="N",
-                   help="stage-1 block-bootstrap replicates for the intervals (default 200; 0 = off)")
-    p.add_argument("--block-km", type=_positive, default=1.0, metavar="KM",
-                   help="bootstrap block length in km of road (default 1.0, see docs/uncertainty.md)")
+    _training_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     _data_options(p)
@@ -110,8 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on an existing Dask cluster")
     p.add_argument("--model", type=Path, help="model TOML for vehicles without their own (default: default.toml)")
     p.add_argument("--mass", type=float, help="mass in kg for vehicles without a manifest mass_kg")
-    p.add_argument("--seed", type=int, default=7, help="random seed (default 7)")
-    p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
+    _training_options(p)
     p.add_argument("--force", action="store_true", help="refit vehicles whose run folder is complete")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _data_options(p)
@@ -271,7 +282,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from phvehicle.models.spec import DEFAULT_SPEC, load_spec
     from phvehicle.report.fitrun import fit_into_run
     from phvehicle.report.run import check_out_dir
-    from phvehicle.training.config import TrainConfig
 
     t_start = time.perf_counter()
     threads = os.environ.get("PHVEHICLE_THREADS", "1")
@@ -287,8 +297,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     spec = load_spec(spec_path)
     if args.mass is not None:
         spec = spec.with_mass(args.mass)
-    cfg = TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
-                      bootstrap_block_m=1000.0 * args.block_km)
+    cfg = _train_config(args)
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
                                       "stage1-gradient": cfg.gradient_epochs})
@@ -318,13 +327,12 @@ def _fresh_run_dir() -> Path:
 
 def cmd_fleet(args: argparse.Namespace) -> int:
     from phvehicle.fleet.run import run_fleet
-    from phvehicle.training.config import TrainConfig
 
     if args.mass is not None and not 0 < args.mass <= 1e6:
         raise ValueError(f"--mass must be in (0, 1e6] kg, got {args.mass}")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     summary = run_fleet(args.source, args.out, workers=args.workers, scheduler=args.scheduler, model=args.model,
-                        mass_kg=args.mass, columns=args.columns, config=TrainConfig(seed=args.seed),
+                        mass_kg=args.mass, columns=args.columns, config=_train_config(args),
                         blackbox=not args.no_blackbox, drop_invalid=args.drop_invalid, resample=args.resample,
                         force=args.force, quiet=args.quiet, log=say)
     n, failed = len(summary.rows), summary.failed

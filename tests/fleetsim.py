@@ -13,27 +13,29 @@ from pathlib import Path
 import numpy as np
 
 from phvehicle.datasets import simulator as sim
+from phvehicle.datasets.simulator import dynamics, parameters, route as routes, sensors, truth as truths
 
-SPIN_LOSS_N = 10.0  # as in simulator.make_car
+SPIN_LOSS_N = 10.0  # as in simulator.parameters.make_car
 
 
 def simulate_trip(vehicle_seed: int, trip_seed: int, minutes: float, payload_kg: float,
                   base_mass_kg: float = 1500.0) -> sim.Simulation:
     """One trip of the car drawn with `vehicle_seed`, on the route and sensors drawn with `trip_seed`."""
-    car = sim.make_car(np.random.default_rng(vehicle_seed))
+    car = parameters.make_car(np.random.default_rng(vehicle_seed))
     mass = base_mass_kg + payload_kg
-    car = dataclasses.replace(car, mass_kg=mass, road_load_A_N=mass * sim.G * car.rolling_coefficient + SPIN_LOSS_N)
+    car = dataclasses.replace(car, mass_kg=mass,
+                              road_load_A_N=mass * parameters.G * car.rolling_coefficient + SPIN_LOSS_N)
     rng = np.random.default_rng(trip_seed)
-    driver, sens = sim.Driver(), sim.make_sensors(rng)
+    driver, sens = parameters.Driver(), parameters.make_sensors(rng)
     seconds = minutes * 60.0
-    target_m = sim.BENCHMARK_KM * 1000.0 * minutes / sim.BENCHMARK_MIN
-    route = sim.make_route(rng, 1.5 * target_m + 3000.0, driver)
-    route.speed_factor = sim.calibrate_speed_factor(route, driver, seconds, target_m)
-    plan = sim.speed_plan(route, driver, route.speed_factor)
-    hist = sim.integrate(car, driver, route, plan, int(round(seconds * sim.INTERNAL_RATE_HZ)),
-                         sim._shift_durations(rng, 4096))
-    frame, corr = sim.build_frame(rng, car, route, hist, sens)
-    truth = sim.make_truth(trip_seed, minutes, car, driver, route, sens, frame, corr)
+    target_m = parameters.BENCHMARK_KM * 1000.0 * minutes / parameters.BENCHMARK_MIN
+    route = routes.make_route(rng, 1.5 * target_m + 3000.0, driver)
+    route.speed_factor = routes.calibrate_speed_factor(route, driver, seconds, target_m)
+    plan = routes.speed_plan(route, driver, route.speed_factor)
+    hist = dynamics.integrate(car, driver, route, plan, int(round(seconds * parameters.INTERNAL_RATE_HZ)),
+                              dynamics._shift_durations(rng, 4096))
+    frame, corr = sensors.build_frame(rng, car, route, hist, sens)
+    truth = truths.make_truth(trip_seed, minutes, car, driver, route, sens, frame, corr)
     truth["payload_kg"] = payload_kg
     return sim.Simulation(frame=frame, truth=truth)
 

@@ -28,7 +28,7 @@ from phvehicle.report.fitrun import fit_into_run
 from phvehicle.training.config import TrainConfig
 
 PAYLOADS = {"car_a": [0.0, 150.0], "car_b": [0.0, 80.0], "car_c": [120.0, 0.0]}
-CFG = TrainConfig(max_epochs=12, patience=6, blackbox_epochs=6)
+CFG = TrainConfig(max_epochs=12, patience=6, blackbox_epochs=6, bootstrap_replicates=20)
 PAYLOAD_TOLERANCE_KG = 50.0  # the target on a ~1500 kg car
 
 

@@ -8,7 +8,8 @@ from phvehicle.fleet.figures import payload_figure, road_load_figure
 from phvehicle.fleet.markdown import render_fleet
 from phvehicle.fleet.outliers import outlier_reasons
 from phvehicle.fleet.tables import write_tables
-from phvehicle.report.run import write_text
+from phvehicle.fleet.task import run_folder
+from phvehicle.report.run import RunPaths, read_json, write_text
 
 
 def write_fleet_report(summary: Any, info: dict[str, Any]) -> None:
@@ -19,8 +20,16 @@ def write_fleet_report(summary: Any, info: dict[str, Any]) -> None:
     write_tables(out, summary.rows, summary.trips)
     figures = {}
     fig_dir = out / "figures"
-    if road_load_figure(summary.rows, outliers, fig_dir / "road_load.png"):
+    metrics = {r["vehicle"]: _metrics(run_folder(out, r["vehicle"])) for r in summary.rows if r["status"] == "ok"}
+    if road_load_figure(summary.rows, metrics, fig_dir / "road_load.png"):
         figures["road_load"] = "figures/road_load.png"
     if payload_figure(summary.trips, fig_dir / "payload.png"):
         figures["payload"] = "figures/payload.png"
     write_text(out / "fleet.md", render_fleet(summary.rows, summary.trips, outliers, figures, info))
+
+
+def _metrics(run: Any) -> dict[str, Any]:
+    try:
+        return read_json(RunPaths(run).metrics)
+    except ValueError:  # a run folder removed by hand since: the row still stands, its point has no interval
+        return {}

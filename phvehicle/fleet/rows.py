@@ -43,21 +43,14 @@ def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any])
 
 
 def _uncertainties(metrics: dict[str, Any]) -> dict[str, Any]:
-    """Flat `<block>_<key>` columns of any interval numbers in metrics.json's "uncertainty" block."""
-    block = metrics.get("uncertainty")
+    """`<name>_se`, `<name>_lo`, `<name>_hi` of every 95 % interval of metrics.json's "uncertainty"
+    block (docs/uncertainty.md) and the names flagged "not identified"; nothing where the run has none."""
+    block = metrics.get("uncertainty") or {}
     out: dict[str, Any] = {}
-    if not isinstance(block, dict):
-        return out
-
-    def walk(prefix: str, obj: Any) -> None:
-        if isinstance(obj, dict):
-            for k, v in obj.items():
-                walk(f"{prefix}_{k}", v)
-        elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
-            out[prefix] = obj
-        elif isinstance(obj, list) and len(obj) == 2 and all(isinstance(x, (int, float)) for x in obj):
-            out[f"{prefix}_lo"], out[f"{prefix}_hi"] = obj
-    walk("unc", block)
+    for name, iv in (block.get("intervals") or {}).items():
+        out.update({f"{name}_se": iv.get("se"), f"{name}_lo": iv.get("lo"), f"{name}_hi": iv.get("hi")})
+    if "intervals" in block:
+        out["not_identified"] = " ".join(sorted(block.get("not_identified") or {}))
     return out
 
 

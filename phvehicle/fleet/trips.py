@@ -13,8 +13,6 @@ from phvehicle.fleet.payload import TripGain, payloads, trip_gain
 from phvehicle.report import evaluation as ev
 from phvehicle.training.pipeline import FitResult
 
-RANGE_INPUTS = ("vel", "trq", "brk")  # the command and state inputs whose training range a trip can leave
-
 
 def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[dict[str, Any]]:
     """Per-trip rows of `trips.csv` for a fitted vehicle (pooled model, each trip on its own)."""
@@ -26,7 +24,9 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
     ends = valid_ends(seg, result.ends.history, moving)
     out = ev.outputs_at(vm, prep, ends)
     c0 = float(np.ravel(result.values.get("c0", [0.0]))[0])
-    lo, hi = _training_range(result)
+    ranges = ev.input_ranges(prep, prep.splits.train, vm.input_names)  # as metrics.json's extrapolation guard
+    flags = ev.outside_range(prep, ends, ranges, vm.windows)
+    outside = np.any(np.array(list(flags.values())), axis=0) if flags else None
     gains: list[TripGain] = []
     rows = []
     for t in trips:
@@ -35,8 +35,6 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
         e = ends[pick]
         gains.append(trip_gain(sub, prep.acc_bar[e], c0))
         val = prep.splits.val[e]
-        inside = np.arange(t.start, t.stop)
-        trip_moving = inside[moving[inside]]
         rows.append({
             "vehicle": vehicle,
             "file": t.file,
@@ -47,30 +45,10 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
             "rmse_val": ev.rmse(sub["a_hat"][val], prep.acc_bar[e][val]) if val.any() else None,
             "val_windows": int(val.sum()),
             "rmse_all": ev.rmse(sub["a_hat"], prep.acc_bar[e]),
-            "outside_training_range": _outside(result, trip_moving, lo, hi),
+            "outside_training_range": float(outside[pick].mean()) if outside is not None and pick.any() else None,
         })
     dm, dm_sd, label = payloads(gains, [t.reference for t in trips], result.spec.mass)
     for row, g, d, s in zip(rows, gains, dm, dm_sd):
         row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_sd": g.gain_sd, "payload_kg": d,
                     "payload_sd_kg": s, "payload_reference": label})
     return rows
-
-
-def _training_range(result: FitResult) -> tuple[dict[str, float], dict[str, float]]:
-    series = result.prep.series()
-    idx = result.ends.train
-    lo = {n: float(np.min(series[n][idx])) for n in RANGE_INPUTS if n in series and idx.size}
-    hi = {n: float(np.max(series[n][idx])) for n in RANGE_INPUTS if n in series and idx.size}
-    return lo, hi
-
-
-def _outside(result: FitResult, idx: np.ndarray, lo: dict[str, float], hi: dict[str, float]) -> float | None:
-    """Share of the trip's moving samples where any input lies outside its range on the training windows."""
-    if idx.size == 0 or not lo:
-        return None
-    series = result.prep.series()
-    out = np.zeros(idx.size, dtype=bool)
-    for name in lo:
-        x = series[name][idx]
-        out |= (x < lo[name]) | (x > hi[name])
-    return float(out.mean())

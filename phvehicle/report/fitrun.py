@@ -16,13 +16,11 @@ from phvehicle.report import evaluation as ev
 from phvehicle.report.markdown import render_report
 from phvehicle.report.plotdata import PlotData
 from phvehicle.report.roadload_figure import point_from_metrics, write_road_load
-from phvehicle.report.run import RunPaths, write_json, write_text
-from phvehicle.training.identifiability import WIDTH_FRACTION
-from phvehicle.training.pipeline import FitResult
-from phvehicle.report.run import staged_run
+from phvehicle.report.run import RunPaths, staged_run, write_json, write_text
 from phvehicle.training.config import TrainConfig
+from phvehicle.training.identifiability import WIDTH_FRACTION
 from phvehicle.training.nnfit import Progress
-from phvehicle.training.pipeline import fit
+from phvehicle.training.pipeline import FitResult, fit
 from phvehicle.training.stage1 import MIN_GEAR_WINDOWS
 
 Log = Callable[[str], None]
