@@ -16,7 +16,7 @@ from phvehicle.training import bootstrap as bs
 from phvehicle.training import identifiability, pipeline, stage1
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.regressors import backbone_regressors
-from phvehicle.training.uncertainty import interval, payload_samples, stage1_uncertainty
+from phvehicle.training.uncertainty import interval, payload_samples, slope_replicates, stage1_uncertainty
 
 URBAN_MPS = 50.0 / 3.6  # the urban speed limit: a drive that never leaves town
 
@@ -176,3 +176,24 @@ def test_road_load_figure_takes_a_fleet(tmp_path):
     assert path.stat().st_size > 10000
     with pytest.raises(ValueError):
         write_road_load([], tmp_path / "none.png")
+
+
+def test_slope_replicates_give_a_calibrated_payload_interval():
+    """A trip's gain with errors correlated over ~300 m of road: the block bootstrap's SE matches the
+    spread of the estimate over independent trips (Monte Carlo), and Delta m = 0 is inside."""
+    rng = np.random.default_rng(5)
+    n, ds = 12000, 3.0  # 36 km of windows, 3 m apart
+    s = np.arange(n) * ds
+    ends = np.arange(n)
+    est, ses = [], []
+    for _ in range(40):
+        x = rng.normal(size=n)
+        e = np.convolve(rng.normal(size=n + 99), np.ones(100) / 10.0, "valid")  # correlated over 300 m
+        y = 0.9 * x + e
+        g, reps = slope_replicates(x, y, ends, s, replicates=200, seed=int(rng.integers(1 << 30)))
+        est.append(g)
+        ses.append(np.std(reps, ddof=1))
+    ratio = np.mean(ses) / np.std(est, ddof=1)
+    assert 0.7 < ratio < 1.4, ratio
+    dm = interval(1500.0 * (0.9 / g - 1.0), payload_samples(reps / 0.9, 1500.0), "kg")
+    assert dm.lo < 0.0 < dm.hi  # the trip carries no payload (gain = the reference's 0.9)

@@ -195,17 +195,20 @@ def full_theta(pieces: Pieces, lam: float) -> np.ndarray:
 
 
 def bias_replicates(a: np.ndarray, v: np.ndarray, dt: float, b_star: float, cells: Cells, draws: np.ndarray,
-                    trip: int, keep: np.ndarray) -> np.ndarray:
+                    trip: int, keep: np.ndarray, segment: np.ndarray | None = None) -> np.ndarray:
     """b* of eq. (35) of trip `trip` on each replicate's cells of that trip.
 
     r_k = sum_{j<k} dt a_j - (v_k - v_0) has increments d_j = dt a_j - (v_{j+1} - v_j) = dt b + e_j. The
     residual increments e_j = d_j - dt b* of the drawn cells are laid end to end, integrated, and b* is
-    re-estimated by the closed form of eq. (35) over the samples `keep` marks.
+    re-estimated by the closed form of eq. (35) over the samples `keep` marks. No increment spans the
+    gap between two segments (eq. 35 integrates within segments).
     """
     mine = np.flatnonzero(cells.trip == trip)
     lo, hi = int(cells.first[mine].min()), int(cells.stop[mine].max())
     d = dt * a[lo:hi - 1] - np.diff(v[lo:hi])
     e = np.append(d - dt * b_star, 0.0)  # the last sample has no increment
+    if segment is not None:
+        e[:-1][np.diff(segment[lo:hi]) != 0] = 0.0
     keep_s = keep[lo:hi]
     idx_of = {int(c): np.arange(cells.first[c] - lo, cells.stop[c] - lo) for c in mine}
     cols = cells.trip[draws[0]] == trip  # every replicate has the same trip layout (`draw_blocks`)

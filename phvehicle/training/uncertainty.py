@@ -53,6 +53,25 @@ def payload_samples(gain_ratio: np.ndarray, mass: float) -> np.ndarray:
     return mass * (1.0 / np.asarray(gain_ratio, dtype=np.float64) - 1.0)
 
 
+def slope_replicates(x: np.ndarray, y: np.ndarray, ends: np.ndarray, s: np.ndarray,
+                     block_m: float = bs.DEFAULT_BLOCK_M, replicates: int = bs.DEFAULT_REPLICATES,
+                     seed: int = 7) -> tuple[float, np.ndarray]:
+    """The least-squares slope gamma of y = gamma x + beta over windows ending at `ends` (road
+    coordinate `s`), and its block-bootstrap replicates over road distance: e.g. a trip's drive gain,
+    whose payload is then `payload_samples(replicates / gamma_ref, M)` (issue 12)."""
+    cells = bs.make_cells(s, [np.arange(ends[0], ends[-1] + 1)], ends, block_m)
+    c = cells.of_end
+    sums = np.stack([np.bincount(c, w, cells.n) for w in (np.ones_like(x), x, y, x * x, x * y)], axis=1)
+    draws = bs.draw_blocks(cells, replicates, seed)
+    mult = np.stack([np.bincount(row, minlength=cells.n) for row in draws])
+
+    def slope(t: np.ndarray) -> np.ndarray:
+        n, sx, sy, sxx, sxy = t.T
+        return (sxy - sx * sy / n) / (sxx - sx * sx / n)
+
+    return float(slope(sums.sum(axis=0)[None])[0]), slope(mult @ sums)
+
+
 def quantities(theta: np.ndarray, blocks: dict[str, slice], scales: dict[str, float], mass: float,
                gears: tuple[int, ...]) -> dict[str, tuple[np.ndarray, str, float | None]]:
     """Physical quantities of parameter vectors `theta` (rows): name -> (values, unit, lower bound)."""
@@ -143,7 +162,8 @@ def stage1_uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, infos:
     for t in trips:
         per_sample_b[t.start:t.stop] = t.b_star
     a = prep.acc_bar + per_sample_b  # the acceleration b* was estimated from
-    b_reps = np.column_stack([bs.bias_replicates(a, drive.column("vel"), drive.dt, t.b_star, cells, draws, i, t.mask)
+    seg = drive.frame["segment"].to_numpy()
+    b_reps = np.column_stack([bs.bias_replicates(a, drive.column("vel"), drive.dt, t.b_star, cells, draws, i, t.mask, seg)
                               for i, t in enumerate(trips)])
     shifts = (b_reps - np.array([t.b_star for t in trips]))[:, cells.trip]
     pieces = bs.cell_pieces(regressors, ends, prep.acc_bar[ends], cells.of_end, cells.n, infos, weights)
