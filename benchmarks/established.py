@@ -38,7 +38,7 @@ EPOCHS, BATCH, LR, WEIGHT_DECAY, GRAVITY_DECAY, SEED = 150, 128, 3e-5, 1e-5, 0.1
 
 def build(centers: list[int]) -> Any:
     """Declare and neuralize the example's graph; returns the Modely."""
-    from phvehicle.models.nn import nn
+    from phvehicle.models.nnadapter import nn
 
     nn.clearNames()
     negexp = {"size_index": 0, "first_value": 0.002, "lambda": 3}

@@ -26,7 +26,7 @@ def main() -> None:
     from phvehicle.datasets.embedded import default_drive
     from phvehicle.datasets.io import load_drive
     from phvehicle.datasets.preprocessing import prepare
-    from phvehicle.models import export
+    from phvehicle.models import fused
     from phvehicle.report import evaluation as ev
     from phvehicle.report.loadrun import load_run
     from phvehicle.training.pipeline import protocol_ends
@@ -52,7 +52,7 @@ def main() -> None:
     out: dict = {"stretch_samples": int(len(stretch))}
     base, out["graph_cpu_s"] = timed(freerun.graph_predict(vm))
     for dtype, name in ((torch.float64, "fused_f64"), (torch.float32, "fused_f32")):
-        metrics, out[f"{name}_cpu_s"] = timed(export.fused_model(vm, dtype).predict_a_hat)
+        metrics, out[f"{name}_cpu_s"] = timed(fused.fused_model(vm, dtype).predict_a_hat)
         out[f"{name}_max_metric_difference"] = max(
             abs(metrics[k] - base[k]) for k in base if isinstance(base[k], float) and isinstance(metrics.get(k), float))
     out["metrics_graph"] = base

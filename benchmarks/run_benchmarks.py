@@ -551,10 +551,10 @@ def render(h: Harness, command: str) -> str:
         L.append(table(["comparison", "max abs difference"], [[k, v] for k, v in inf["parity_max_abs_mps2"].items()]))
         L.append("")
         L.append("Before / after: the nnodely export (`vehicle.py`, dict call) is the *before*. Two are the *after*. "
-                 "`export.trace_standalone` traces, freezes and runs optimize_for_inference on the same module. "
-                 "`export.fused_model` folds the graph into one input matrix, a per-gear row gather, the residual's "
+                 "`tracing.trace_standalone` (benchmarks/tracing.py) traces, freezes and runs optimize_for_inference on the same module. "
+                 "`fused.fused_model` folds the graph into one input matrix, a per-gear row gather, the residual's "
                  "dense layers and the road-load polynomial, with tanh written as 2 sigmoid(2x) - 1 in float32. "
-                 "`export.export_fused` saves it as `export/vehicle_fused.pt`, measured here after "
+                 "`fused.export_fused` saves it as `export/vehicle_fused.pt`, measured here after "
                  "`torch.jit.load`. Its `a_hat` path does the residual's first layer and every gear's backbone in "
                  "one float32 matrix product; `forward` (all outputs) keeps the backbone in float64. The fused "
                  "evaluator is tested against nnodely on every window (table above), in "

@@ -331,7 +331,8 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
     from phvehicle.datasets.embedded import default_drive
     from phvehicle.datasets.preprocessing import prepare
     from phvehicle.datasets.windows import valid_ends
-    from phvehicle.models import export
+    from phvehicle.models import export, fused
+    from tracing import trace_standalone
     from phvehicle.models.evaluate import graph_windows, run_graph
     from phvehicle.report.loadrun import load_run
 
@@ -367,14 +368,14 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
     standalone = export.load_standalone(run / "export" / "vehicle.py")
     s_out = export.call_standalone(standalone, w32)
     o_out = export.run_onnx(run / "export" / "vehicle.onnx", w32)
-    traced, _ = export.trace_standalone(standalone, batch(1), order=order)
+    traced, _ = trace_standalone(standalone, batch(1), order=order)
     with torch.inference_mode():
         tr = traced(*[torch.as_tensor(w32[k]) for k in order]).reshape(-1).double().numpy()
-    fused32 = export.fused_model(vm, torch.float32)
-    fused64 = export.fused_model(vm, torch.float64)
+    fused32 = fused.fused_model(vm, torch.float32)
+    fused64 = fused.fused_model(vm, torch.float64)
     import tempfile
 
-    fused_file, fused_layout = export.load_fused(export.export_fused(vm, Path(tempfile.mkdtemp(prefix="fused-"))))
+    fused_file, fused_layout = fused.load_fused(fused.export_fused(vm, Path(tempfile.mkdtemp(prefix="fused-"))))
     f32 = fused32.predict(w32)
     f64 = fused64.predict(windows)
     steps = np.array([fused64.step({k: v[i:i + 1] for k, v in windows.items()}) for i in range(0, n_all, 97)])
@@ -455,7 +456,7 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
         lat["fused float64 numpy step"] = _latency(lambda: fused64.step(one64), calls)
         lat["exported vehicle_fused.pt a_hat (incl. packing)"] = _latency(
             lambda: float(fused_file.a_hat(*[torch.from_numpy(x.astype(np.float32))
-                                             for x in export.pack_windows(fused_layout, one)])), calls)
+                                             for x in fused.pack_windows(fused_layout, one)])), calls)
         lat["nnodely Modely(...) public call"] = _latency(
             lambda: vm.modely({k: v for k, v in one64.items()}, sampled=True)["a_hat"][0], max(50, calls // 10))
     res["latency"] = lat

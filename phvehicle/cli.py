@@ -384,7 +384,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from phvehicle.models import export
+    from phvehicle.models import export, fused
     from phvehicle.report.loadrun import load_run
     from phvehicle.report.run import RunError, check_out_dir
 
@@ -396,7 +396,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise RunError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
     writer = {"torch": export.export_torch, "onnx": export.export_onnx, "json": export.save_model_json,
-              "fused": export.export_fused}[args.format]
+              "fused": fused.export_fused}[args.format]
     path = writer(export.inference_model(run.model, workspace=out), out)
     print(path)
     return 0

@@ -12,10 +12,13 @@ import pytest
 import torch
 
 from conftest import REPO, SCALES, random_params, random_series
-from phvehicle.models import export
+from phvehicle.models import export, fused
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.spec import load_spec, spec_from_dict
 from phvehicle.models.vehicle import build_vehicle
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from tracing import trace_standalone  # noqa: E402
 
 SPECS = {
     "default": None,
@@ -56,7 +59,7 @@ def test_fused_evaluator_matches_nnodely(name):
     vm = _vehicle(SPECS[name])
     w = _windows(vm)
     ref64, ref32 = run_graph(vm, w, float64=True), run_graph(vm, w)
-    f64, f32 = export.fused_model(vm, torch.float64), export.fused_model(vm, torch.float32)
+    f64, f32 = fused.fused_model(vm, torch.float64), fused.fused_model(vm, torch.float32)
     o64, o32 = f64.predict(w), f32.predict(w)
     assert set(o64) == set(ref64)
     for k in ref64:
@@ -76,13 +79,13 @@ def test_fused_evaluator_matches_nnodely(name):
 
 def test_fused_evaluator_is_scripted_and_rejects_bad_windows():
     vm = _vehicle(None)
-    fused = export.fused_model(vm)
-    assert getattr(fused, "_scripted", None) is not None
+    model = fused.fused_model(vm)
+    assert getattr(model, "_scripted", None) is not None
     w = _windows(vm, 300)
     with pytest.raises(export.ExportError, match="trq"):
-        fused.pack({k: (v[:, 1:] if k == "trq" else v) for k, v in w.items()})
+        model.pack({k: (v[:, 1:] if k == "trq" else v) for k, v in w.items()})
     with pytest.raises(export.ExportError, match="missing input 'brk'"):
-        fused.pack({k: v for k, v in w.items() if k != "brk"})
+        model.pack({k: v for k, v in w.items() if k != "brk"})
 
 
 def test_traced_standalone_matches_the_export(tmp_path):
@@ -90,7 +93,7 @@ def test_traced_standalone_matches_the_export(tmp_path):
     w = _windows(vm, 400)
     module = export.load_standalone(export.export_torch(vm, tmp_path))
     order = export.onnx_input_order(vm)
-    traced, names = export.trace_standalone(module, {k: v[:1] for k, v in w.items()}, order=order)
+    traced, names = trace_standalone(module, {k: v[:1] for k, v in w.items()}, order=order)
     assert names == order
     with torch.inference_mode():
         out = traced(*[torch.as_tensor(w[k], dtype=torch.float32) for k in order]).reshape(-1).double().numpy()

@@ -20,11 +20,8 @@ from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.export import (
     ExportError,
     call_standalone,
-    export_fused,
     export_onnx,
     export_torch,
-    load_fused,
-    pack_windows,
     inference_model,
     load_model_json,
     load_standalone,
@@ -33,6 +30,7 @@ from phvehicle.models.export import (
     run_onnx,
     save_model_json,
 )
+from phvehicle.models.fused import export_fused, load_fused, pack_windows
 from phvehicle.models.spec import load_spec
 from phvehicle.models.vehicle import TARGET, build_vehicle
 
@@ -192,7 +190,7 @@ def test_onnx_inputs_in_documented_order_with_dynamic_batch(exported, vehicle) -
     assert [name for name, _ in inputs] == onnx_input_order(vehicle) == ["vel", "trq", "gear", "brk", "grade"]
     assert all(shape[0] == "batch_size" and shape[1:] == [vehicle.windows[name], 1] for name, shape in inputs)
     assert [o.name for o in session.get_outputs()] == output_names(vehicle)
-    assert output_names(vehicle) == ["a_hat", "a_fir", "a_drive", "a_road", "a_brake", "a_grade", "a_res"]
+    assert output_names(vehicle) == ["a_hat", "a_fir", "a_grade", "a_drive", "a_road", "a_brake", "a_res"]  # eq. (18) order
 
 
 @pytest.mark.parametrize("runner", ["standalone", "onnx_batch64", "onnx_batch1"])

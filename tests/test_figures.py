@@ -131,12 +131,6 @@ def test_optional_branches_overwrite_in_place(rendered, pd, tmp_path):
     assert set(part) == {"kernels", "training"}
     for p in part.values():
         assert mpimg.imread(p)[..., :3].std() > 0.02
-    # "res" (PlotData's docstring) and "F_res" name the residual force as well as "residual" (fitrun's key)
-    full = make_figures(pd, tmp_path / "full", only=["forces"])["forces"].read_bytes()
-    for key in ("res", "F_res"):
-        forces = {k: v for k, v in pd.forces.items() if k != "residual"} | {key: pd.forces["residual"]}
-        alias = make_figures(replace(pd, forces=forces), tmp_path / key, only=["forces"])["forces"].read_bytes()
-        assert alias == full, key
     with pytest.raises(ValueError, match="unknown figure"):
         make_figures(empty, tmp_path / "bad", only=["nope"])
 

@@ -228,7 +228,7 @@ def test_free_run_matches_the_sequential_euler_loop_through_a_stop():
     assert fr.max_change < 1e-6
     import torch
 
-    from phvehicle.models.export import fused_model
+    from phvehicle.models.fused import fused_model
 
     fused = free_run(vm, series, ends, 0.05, chunk=70, predict=fused_model(vm, torch.float64).predict_a_hat)
     np.testing.assert_allclose(fused.v, ref, atol=1e-5)  # the evaluation's fast path: same trajectory

@@ -265,29 +265,3 @@ def test_parallel_and_sequential_protocols_are_identical(short_drive_dir):
     for name in seq.values:
         assert np.array_equal(par.values[name], seq.values[name]), name
     assert not np.array_equal(seq.values["res_W3"], np.zeros_like(seq.values["res_W3"]))  # it did train
-
-
-def test_load_table_equals_nnodely_loaddata():
-    """The fast dataset loader leaves nnodely with exactly the arrays its own loadData builds."""
-    from phvehicle.models.nn import nn
-    from phvehicle.training.nnfit import load_table
-
-    def model():
-        nn.clearNames()
-        z, y = nn.Input("z", dimensions=4), nn.Input("y")
-        out = nn.Linear(W=nn.Parameter("W", dimensions=(4, 1), values=[[1.0], [2.0], [3.0], [4.0]]), b=False)(z.last())
-        m = nn.Modely(visualizer=None, seed=1)
-        m.addModel("m", [nn.Output("o", out)])
-        m.addMinimize("l", out, y.last(), "mse")
-        m.neuralizeModel(0.05)
-        return m
-
-    rng = np.random.default_rng(0)
-    cols = {"z": rng.normal(size=(37, 4)).astype(np.float32), "y": rng.normal(size=37)}
-    ref, fast = model(), model()
-    ref.loadData("d", {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()})
-    load_table(fast, "d", cols)
-    assert fast._num_of_samples["d"] == ref._num_of_samples["d"] == 37
-    for k in cols:
-        a, b = fast._data["d"][k], ref._data["d"][k]
-        assert a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b), k

@@ -1,7 +1,8 @@
 """One builder per force channel of eq. (15); each returns an acceleration-level nnodely Stream.
 
 Every builder returns a `Channel`: its stream (force / M, so the momentum balance can add channels
-without knowing what they are), the parameters it declares and their sign constraints. Signs follow
+without knowing what they are), the parameters it declares and their sign constraints. What else
+the package knows about each channel (sign, output, regressors, fold, ...) is its entry in `registry`. Signs follow
 the paper: drive and residual enter eq. (18) with +, road and brake with -, and their streams are the
 non-negative magnitudes F_road/M and F_brake/M; the grade stream is already -g h'(s).
 """
@@ -13,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from phvehicle.models.nn import nn
+from phvehicle.models.nnadapter import nn
 from phvehicle.models.spec import ModelSpec
 
 G = 9.81  # m/s^2
@@ -58,6 +59,14 @@ class GraphInputs:
     alt: Any | None  # alt1..alt21 window, local_window mode
     scale: dict[str, Any]  # name -> nnodely Constant
     init: dict[str, Any]  # parameter name -> initial values (nested lists), overrides the defaults
+    seed: int = 7  # the residual's initial draw
+    others: dict[str, Any] = field(default_factory=dict)  # further inputs, declared on first use
+
+    def input(self, name: str, dimensions: int = 1) -> Any:
+        """An nnodely Input a channel kind beyond the built-in ones reads (declared once per graph)."""
+        if name not in self.others:
+            self.others[name] = nn.Input(name, dimensions=dimensions)
+        return self.others[name]
 
 
 def _init(init: dict[str, Any], name: str, default: np.ndarray) -> list:
@@ -65,10 +74,6 @@ def _init(init: dict[str, Any], name: str, default: np.ndarray) -> list:
     if name in init:
         return init[name]
     return np.asarray(default, dtype=np.float64).tolist()
-
-
-def _values(ctx: GraphInputs, name: str, default: np.ndarray) -> list:
-    return _init(ctx.init, name, default)
 
 
 def gear_centers(spec: ModelSpec) -> list[int]:
@@ -89,7 +94,7 @@ def drive_channel(ctx: GraphInputs) -> Channel:
 
     def kernel(idx: list[int]) -> Any:
         name = names[idx[0]]
-        return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_values(ctx, name, np.zeros((n_h, 1)))))
+        return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_init(ctx.init, name, np.zeros((n_h, 1)))))
 
     history = ctx.drive.sw(n_h) / ctx.scale["trq_scale"]
     stream = nn.LocalModel(input_function=kernel, pass_indexes=True)(history, gear_onehot(ctx))
@@ -104,7 +109,7 @@ def road_channel(ctx: GraphInputs) -> Channel:
     stream = None
     params: dict[str, ParamInfo] = {}
     for term in ctx.spec.road.terms:
-        c = nn.Parameter(term, values=_values(ctx, term, np.array([0.0])))
+        c = nn.Parameter(term, values=_init(ctx.init, term, np.array([0.0])))
         piece = c if power[term] == 0 else c * (v if power[term] == 1 else v * v)
         stream = piece if stream is None else stream + piece
         params[term] = ParamInfo((1,), NONNEG, "road")
@@ -116,7 +121,7 @@ def road_channel(ctx: GraphInputs) -> Channel:
 def brake_channel(ctx: GraphInputs) -> Channel:
     """a_brake = w_b^T b~_k^[n_h] with w_b >= 0, eq. (31) divided by M."""
     n_h = ctx.spec.n_h
-    w = nn.Parameter("wb", sw=n_h, values=_values(ctx, "wb", np.zeros((n_h, 1))))
+    w = nn.Parameter("wb", sw=n_h, values=_init(ctx.init, "wb", np.zeros((n_h, 1))))
     stream = nn.Fir(W=w)(ctx.brake.sw(n_h) / ctx.scale["brk_scale"])
     return Channel("brake", stream, {"wb": ParamInfo((n_h, 1), NONNEG, "brake")}, (ctx.spec.brake.input,), "FIR of the brake command")
 
@@ -126,8 +131,8 @@ def grade_channel(ctx: GraphInputs) -> Channel:
     if ctx.spec.grade.mode == "profile":
         stream = nn.Constant("minus_g", values=[-G]) * ctx.grade.last()
         return Channel("grade", stream, {}, ("grade",), "fixed -g h'(s) from the reconstructed profile")
-    w = nn.Parameter("wg", dimensions=(N_ALT_WINDOW, 1), values=_values(ctx, "wg", np.zeros((N_ALT_WINDOW, 1))))
-    b = nn.Parameter("bg", values=_values(ctx, "bg", np.zeros(1)))
+    w = nn.Parameter("wg", dimensions=(N_ALT_WINDOW, 1), values=_init(ctx.init, "wg", np.zeros((N_ALT_WINDOW, 1))))
+    b = nn.Parameter("bg", values=_init(ctx.init, "bg", np.zeros(1)))
     stream = nn.Linear(W=w, b=b)(ctx.alt.last() / ctx.scale["alt_scale"])
     params = {"wg": ParamInfo((N_ALT_WINDOW, 1), SIGNED, "grade"), "bg": ParamInfo((1,), SIGNED, "grade")}
     return Channel("grade", stream, params, ("alt",), "learned local road-geometry map of alt1..alt21")
@@ -220,10 +225,10 @@ def bounded(spec: ModelSpec, f: Any) -> Any:
     return nn.Constant("res_bound", values=[spec.residual.bound_mps2]) * nn.Tanh(f)
 
 
-def residual_channel(ctx: GraphInputs, seed: int) -> Channel:
+def residual_channel(ctx: GraphInputs) -> Channel:
     """Delta a_res = B tanh(f(z_k)), eq. (43); f is a tanh MLP whose last layer starts at zero (eq. 45)."""
     feats = residual_features(ctx)
-    f, params = mlp(feats, ctx.spec.residual.hidden, "res", np.random.default_rng(seed),
+    f, params = mlp(feats, ctx.spec.residual.hidden, "res", np.random.default_rng(ctx.seed),
                     zero_last=True, owner="residual", init=ctx.init)
     inputs = tuple(dict.fromkeys(feat.source for feat in feats.values()))
     return Channel("residual", bounded(ctx.spec, f), params, inputs, "bounded residual B tanh(MLP)")

@@ -6,20 +6,19 @@ from pathlib import Path
 from typing import Any
 
 from phvehicle.models.spec import load_spec
-from phvehicle.models.vehicle import OUTPUTS, build_vehicle
+from phvehicle.models.registry import present
+from phvehicle.models.vehicle import build_vehicle
 
 _PLACEHOLDER_SCALES = dict(v_scale=1.0, trq_scale=1.0, brk_scale=1.0, grade_scale=1.0, alt_scale=1.0, s_a=1.0)
-_SIGN = {"grade": "+", "drive": "+", "road": "-", "brake": "-", "residual": "+"}
-_FORCE = {"grade": "-M g h'(s)", "drive": "F_drive", "road": "F_road", "brake": "F_brake", "residual": "F_res"}
 
 
 def describe(path: str | Path | None = None) -> dict[str, Any]:
     """Build the spec's graph (with unit placeholder scales) and report what it contains."""
     spec = load_spec(path)
     vm = build_vehicle(spec, _PLACEHOLDER_SCALES, with_losses=False)
-    order = [c for c in ("grade", "drive", "road", "brake", "residual") if c in vm.channels]
-    terms = " ".join(f"{_SIGN[c]} {_FORCE[c] if c != 'grade' or spec.grade.mode == 'profile' else 'M a_geom(alt1..alt21)'}"
-                     for c in order)
+    kinds = present(spec)
+    order = [k.name for k in kinds]
+    terms = " ".join(f"{'+' if k.sign > 0 else '-'} {k.label(spec)}" for k in kinds)
     return {
         "source": spec.source,
         "history": spec.n_h,
@@ -27,8 +26,8 @@ def describe(path: str | Path | None = None) -> dict[str, Any]:
         "sample_time_s": spec.vehicle.sample_time_s,
         "grade_mode": spec.grade.mode if spec.grade.enabled else None,
         "channels": order,
-        "channel_details": {c: {"inputs": list(vm.channels[c].inputs), "output": OUTPUTS[c],
-                                "description": vm.channels[c].description} for c in order},
+        "channel_details": {k.name: {"inputs": list(vm.channels[k.name].inputs), "output": k.output,
+                                     "description": vm.channels[k.name].description} for k in kinds},
         "parameters": {n: {"shape": list(i.shape), "constraint": i.constraint, "channel": i.channel}
                        for n, i in vm.params.items()},
         "inputs": {n: w for n, w in vm.windows.items()},

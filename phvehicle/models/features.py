@@ -15,7 +15,8 @@ import numpy as np
 
 from phvehicle.datasets.windows import make_windows
 from phvehicle.models import channels as ch
-from phvehicle.models.nn import nn
+from phvehicle.models import nnadapter
+from phvehicle.models.nnadapter import nn
 from phvehicle.models.spec import ModelSpec
 
 FEATURE_INPUT = "z"  # the input that carries z_k in the graphs trained over Z
@@ -45,6 +46,7 @@ def feature_input(dim: int) -> dict[str, ch.Feature]:
 class FeatureMap:
     """The nnodely graph whose outputs are the feature groups of z_k."""
 
+    @nnadapter.quietly
     def __init__(self, spec: ModelSpec, scales: Mapping[str, float]) -> None:
         nn.clearNames()
         feats = ch.residual_features(feature_context(spec, scales))
@@ -52,7 +54,7 @@ class FeatureMap:
         self.modely: Any = nn.Modely(visualizer=None, seed=0)
         self.modely.addModel("features", [nn.Output(f"z_{f}", feat.stream) for f, feat in feats.items()])
         self.modely.neuralizeModel(spec.vehicle.sample_time_s)
-        self.windows = {n: int(d["ntot"]) for n, d in self.modely._model_def["Inputs"].items()}
+        self.windows = nnadapter.input_windows(self.modely)
 
     @property
     def dim(self) -> int:
@@ -63,13 +65,12 @@ class FeatureMap:
         import torch
 
         out = np.zeros((len(ends), self.dim), dtype=np.float32)
-        module = self.modely._model
-        module.eval()
+        nnadapter.torch_module(self.modely).eval()
         with torch.no_grad():
             for lo in range(0, len(ends), batch):
                 chunk = ends[lo:lo + batch]
                 w = make_windows(series, self.windows, chunk)
-                y = module({k: torch.tensor(v, dtype=torch.float32) for k, v in w.items()})[0]
+                y = nnadapter.forward(self.modely, {k: torch.tensor(v, dtype=torch.float32) for k, v in w.items()})
                 out[lo:lo + len(chunk)] = np.concatenate(
                     [y[f"z_{f}"].reshape(len(chunk), -1).numpy() for f in self.layout], axis=1)
         return out

@@ -3,7 +3,7 @@
 In stage 2 the backbone a_FIR is frozen (section 4) and z_k is parameter-free (`features`), so both
 are evaluated once per window and enter this graph as inputs:
 
-    a_hat = momentum_balance(backbone=a_FIR, residual=B tanh(f(z_k)))
+    a_hat = momentum_balance({"residual": B tanh(f(z_k))}, backbone=a_FIR)
 
 with the same MLP f, the same losses 'fit' and 'pen' of eq. (46) and the same parameters as the full
 vehicle graph, except that the first layer's per-group weights `res_W1_<group>` are one matrix
@@ -19,13 +19,15 @@ import numpy as np
 
 from phvehicle.models import channels as ch
 from phvehicle.models.features import FEATURE_INPUT, feature_input
-from phvehicle.models.nn import nn
+from phvehicle.models import nnadapter
+from phvehicle.models.nnadapter import nn
 from phvehicle.models.spec import ModelSpec
-from phvehicle.models.vehicle import TARGET, VehicleModel, add_residual_losses, momentum_balance, nn_input_windows
+from phvehicle.models.vehicle import TARGET, VehicleModel, add_residual_losses, momentum_balance
 
 BACKBONE_INPUT = "a_fir_in"  # the frozen backbone's a_FIR per window
 
 
+@nnadapter.quietly
 def build_frozen(spec: ModelSpec, scales: Mapping[str, float], residual_values: Mapping[str, np.ndarray],
                  dim: int, seed: int) -> VehicleModel:
     """The residual-only training graph with the given (stacked) residual values as its start."""
@@ -34,11 +36,11 @@ def build_frozen(spec: ModelSpec, scales: Mapping[str, float], residual_values: 
     f, params = ch.mlp(feature_input(dim), spec.residual.hidden, "res", np.random.default_rng(seed),
                        zero_last=True, owner="residual", init=init)
     residual = ch.bounded(spec, f)
-    a_hat = momentum_balance(backbone=nn.Input(BACKBONE_INPUT).last(), residual=residual)
+    a_hat = momentum_balance({"residual": residual}, backbone=nn.Input(BACKBONE_INPUT).last())
     m = nn.Modely(visualizer=None, seed=seed)
     m.addModel("residual", [nn.Output("a_res", residual)])
     m.addModel("full", [nn.Output("a_hat", a_hat)])
     add_residual_losses(m, a_hat, residual, nn.Constant("s_a", values=[float(scales["s_a"])]), nn.Input(TARGET).last())
     m.neuralizeModel(spec.vehicle.sample_time_s)
     channel = ch.Channel("residual", residual, params, (FEATURE_INPUT,))
-    return VehicleModel(spec, dict(scales), m, {"residual": channel}, nn_input_windows(m))
+    return VehicleModel(spec, dict(scales), m, {"residual": channel}, nnadapter.input_windows(m))

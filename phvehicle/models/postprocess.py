@@ -12,6 +12,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from phvehicle.models.channels import G, ParamInfo
+from phvehicle.models.registry import kinds
+from phvehicle.models.vehicle import momentum_balance
 
 WINDOW = 25  # samples (1.25 s) over which measured dH/dt and the port power are compared
 
@@ -51,20 +53,26 @@ def bound_violations(values: Mapping[str, np.ndarray], infos: Mapping[str, Param
 
 @dataclass(frozen=True)
 class Forces:
-    """Channel forces [N] = M x the channel accelerations, and what eq. (22) needs."""
+    """Channel forces [N] = M x the channel accelerations (magnitudes for road and brake, as their
+    streams), keyed by channel kind, and what eq. (22) needs."""
 
-    drive: np.ndarray
-    road: np.ndarray
-    brake: np.ndarray
-    grade: np.ndarray  # -M g h'(s) (profile) or M x the learned grade acceleration
-    residual: np.ndarray
+    channels: dict[str, np.ndarray]  # every registered kind; a disabled channel is zero
     backbone: np.ndarray  # p_dot of the backbone, eq. (21)
     total: np.ndarray  # p_dot of the full predictor, eq. (17)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.channels[name]
+
+    def signed_sum(self, *, port: bool = True, backbone_only: bool = False) -> np.ndarray:
+        """Sum of sign_c F_c over the port channels (eq. 15: u_theta), optionally the backbone's only."""
+        total = momentum_balance({k.name: self.channels[k.name] for k in kinds()
+                                  if (k.port or not port) and (k.backbone or not backbone_only)})
+        return np.zeros_like(self.total) if total is None else total
 
     @property
     def port(self) -> np.ndarray:
         """u_theta of eq. (15)."""
-        return self.drive - self.road - self.brake + self.residual
+        return self.signed_sum()
 
 
 def forces(outputs: Mapping[str, np.ndarray], mass: float) -> Forces:
@@ -72,8 +80,7 @@ def forces(outputs: Mapping[str, np.ndarray], mass: float) -> Forces:
     n = len(outputs["a_hat"])
     zero = np.zeros(n)
     get = lambda k: mass * np.asarray(outputs.get(k, zero), dtype=np.float64)  # noqa: E731
-    return Forces(get("a_drive"), get("a_road"), get("a_brake"), get("a_grade"), get("a_res"),
-                  get("a_fir"), get("a_hat"))
+    return Forces({k.name: get(k.output) for k in kinds()}, get("a_fir"), get("a_hat"))
 
 
 def _rms(x: np.ndarray) -> float:
@@ -111,17 +118,17 @@ def diagnostics(outputs: Mapping[str, np.ndarray], v: np.ndarray, grade: np.ndar
     - The measured storage rate over 1.25 s windows against the model's mean port power v u_theta.
     """
     F = forces(outputs, mass)
-    mgh = -F.grade  # M g h'(s): the grade channel is -M g h'(s)
+    mgh = -F["grade"]  # M g h'(s): the grade channel is -M g h'(s)
     if grade is not None:
         mgh = mass * G * grade
     h_dot_model = mgh * v + v * F.backbone
-    identity = h_dot_model - v * (F.drive - F.road - F.brake)
-    violations = int(np.sum(v * F.road < 0) + np.sum(v * F.brake < 0))
+    identity = h_dot_model - v * F.signed_sum(backbone_only=True)
+    violations = int(sum(np.sum(v * F[k.name] < 0) for k in kinds() if k.dissipative))
     violations += bound_violations(values, infos)
     out: dict[str, Any] = {
-        "min_road_load_force_N": float(np.min(F.road)) if "a_road" in outputs else None,
+        "min_road_load_force_N": float(np.min(F["road"])) if "a_road" in outputs else None,
         "dissipativity_violations": violations,
-        "residual_power_rms_W": _rms(v * F.residual),
+        "residual_power_rms_W": _rms(v * F["residual"]),
         "power_identity_rms_error_W": _rms(identity),
         "port_power_rms_W": _rms(v * F.port),
     }
@@ -137,11 +144,8 @@ def diagnostics(outputs: Mapping[str, np.ndarray], v: np.ndarray, grade: np.ndar
         out["storage_rate_vs_port_power_rms_W"] = None
         out["storage_rate_vs_port_power_corr"] = None
     wh = dt / 3600.0 / 1000.0  # W * samples -> kWh
-    energy = {
-        "drive_supplied_kWh": float(np.sum(v * F.drive) * wh),
-        "road_dissipated_kWh": float(np.sum(v * F.road) * wh),
-        "brake_dissipated_kWh": float(np.sum(v * F.brake) * wh),
-        "residual_kWh": float(np.sum(v * F.residual) * wh),
+    energy = {f"{k.energy}_kWh": float(np.sum(v * F[k.name]) * wh) for k in kinds() if k.energy}
+    energy |= {
         "kinetic_change_kWh": float((st["K"][-1] - st["K"][0]) / 3.6e6),
         "potential_change_kWh": float((st["U"][-1] - st["U"][0]) / 3.6e6) if st["U"] is not None else None,
     }

@@ -12,7 +12,7 @@ from typing import Mapping
 import torch
 
 from phvehicle.models.channels import ParamInfo
-from phvehicle.models.nn import nn
+from phvehicle.models.nnadapter import nn
 
 
 def _tensors(params: torch.Tensor | list) -> list[torch.Tensor]:

@@ -105,10 +105,22 @@ class ModelSpec:
     residual: ResidualSpec = field(default_factory=ResidualSpec)
     source: str = "<defaults>"
     auto: frozenset[str] = AUTO_KEYS  # "table.key" still "auto": placeholders until resolved against a drive
+    extra: tuple[tuple[str, Any], ...] = ()  # tables of channel kinds registered beyond the built-in ones
 
     @property
     def resolved(self) -> bool:
         return not self.auto
+
+    def table(self, name: str) -> Any:
+        """The spec table of channel kind `name` (a registered kind absent from the file: its defaults)."""
+        if name in _BUILTIN:
+            return getattr(self, name)
+        for key, table in self.extra:
+            if key == name:
+                return table
+        from phvehicle.models.registry import kind
+
+        return kind(name).table()
 
     @property
     def n_h(self) -> int:
@@ -131,32 +143,23 @@ class ModelSpec:
 
     def required_columns(self) -> dict[str, str]:
         """Drive columns each enabled channel reads: column -> channel."""
-        need = {"vel": "road"}
-        if self.drive.enabled:
-            need[self.drive.input] = "drive"
-            need["gear"] = "drive"
-        if self.brake.enabled:
-            need[self.brake.input] = "brake"
-        if self.grade.enabled:
-            need["alt" if self.grade.mode == "profile" else "alt1..alt21"] = f"grade ({self.grade.mode})"
-        if self.residual.enabled:  # the residual (and the black box) read their feature histories too
-            feature_columns = {"drive_history": self.drive.input, "drive_increments": self.drive.input,
-                               "brake_history": self.brake.input, "gear_onehot": "gear",
-                               "altitude": "alt" if self.grade.mode == "profile" else "alt1..alt21"}
-            for f in self.residual.features:
-                if f in feature_columns:
-                    need.setdefault(feature_columns[f], f"residual ({f})")
+        from phvehicle.models.registry import present
+
+        need = {"vel": "road"}  # the speed: road load, the free run and the moving-sample mask
+        for k in present(self):
+            for column, what in k.columns(self).items():
+                need.setdefault(column, what)
         return need
 
 
-_SECTIONS: dict[str, type] = {
-    "vehicle": VehicleSpec,
-    "drive": DriveSpec,
-    "road": RoadSpec,
-    "brake": BrakeSpec,
-    "grade": GradeSpec,
-    "residual": ResidualSpec,
-}
+_BUILTIN = ("drive", "road", "brake", "grade", "residual")
+
+
+def _sections() -> dict[str, type]:
+    """TOML table -> dataclass: [vehicle] and the table of every registered channel kind."""
+    from phvehicle.models.registry import kinds
+
+    return {"vehicle": VehicleSpec, **{k.name: k.table for k in kinds()}}
 
 
 def _replace(spec: ModelSpec, **changes: Any) -> ModelSpec:
@@ -182,23 +185,25 @@ def load_spec(path: str | Path | None = None) -> ModelSpec:
 
 def spec_from_dict(raw: dict[str, Any], source: str = "<dict>") -> ModelSpec:
     """Build a validated ModelSpec from a parsed TOML mapping."""
+    known = _sections()
     sections: dict[str, Any] = {}
     auto = set(AUTO_KEYS)
     for section, table in raw.items():
-        if section not in _SECTIONS:
-            raise SpecError(f"{source}: unknown table [{section}]; known: {', '.join(_SECTIONS)}")
+        if section not in known:
+            raise SpecError(f"{source}: unknown table [{section}]; known: {', '.join(known)}")
         if not isinstance(table, dict):
             raise SpecError(f"{source}: [{section}] must be a table")
         given = {k: v for k, v in table.items() if not (f"{section}.{k}" in AUTO_KEYS and v == AUTO)}
         auto -= {f"{section}.{k}" for k in given}
-        sections[section] = _build_section(section, given, source)
-    spec = ModelSpec(**sections, source=source, auto=frozenset(auto))
+        sections[section] = _build_section(known[section], section, given, source)
+    extra = tuple((k, v) for k, v in sections.items() if k != "vehicle" and k not in _BUILTIN)
+    spec = ModelSpec(**{k: v for k, v in sections.items() if k == "vehicle" or k in _BUILTIN},
+                     source=source, auto=frozenset(auto), extra=extra)
     _validate(spec)
     return spec
 
 
-def _build_section(section: str, table: dict[str, Any], source: str) -> Any:
-    cls = _SECTIONS[section]
+def _build_section(cls: type, section: str, table: dict[str, Any], source: str) -> Any:
     defaults = cls()
     values: dict[str, Any] = {}
     for key, value in table.items():
@@ -279,8 +284,11 @@ def _validate(spec: ModelSpec) -> None:
         raise SpecError(f"{src}: [residual] features: unknown {bad}; known: {list(RESIDUAL_FEATURES)}")
     if r.enabled and not r.features:
         raise SpecError(f"{src}: [residual] features must not be empty when the residual is enabled")
-    if not (spec.drive.enabled or spec.road.enabled or spec.brake.enabled or spec.grade.enabled):
-        raise SpecError(f"{src}: every backbone channel is disabled; enable at least one of drive, road, brake, grade")
+    from phvehicle.models.registry import kinds, present
+
+    if not any(k.backbone for k in present(spec)):
+        names = ", ".join(k.name for k in kinds() if k.backbone)
+        raise SpecError(f"{src}: every backbone channel is disabled; enable at least one of {names}")
 
 
 def _validate_limits(spec: ModelSpec) -> None:
@@ -342,8 +350,8 @@ def _toml_value(value: Any) -> str:
 def spec_to_toml(spec: ModelSpec, header: str = "") -> str:
     """Every key of `spec` as a TOML model file (the form a run stores); `load_spec` reads it back equal."""
     lines = [f"# {line}" for line in header.splitlines()]
-    for section in _SECTIONS:
-        table = getattr(spec, section)
+    for section in _sections():
+        table = spec.table(section) if section != "vehicle" else spec.vehicle
         lines += ["", f"[{section}]"]
         for f in fields(table):
             key = f"{section}.{f.name}"

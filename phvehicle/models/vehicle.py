@@ -13,27 +13,31 @@ from typing import Any, Mapping
 import numpy as np
 
 from phvehicle.models import channels as ch
-from phvehicle.models.nn import nn
+from phvehicle.models import registry
+from phvehicle.models import nnadapter
+from phvehicle.models.nnadapter import nn
 from phvehicle.models.spec import ModelSpec
 
 TARGET = "acc"  # the corrected acceleration a_bar of eq. (34); only the losses read it
-OUTPUTS = {"drive": "a_drive", "road": "a_road", "brake": "a_brake", "grade": "a_grade", "residual": "a_res"}
 SCALE_NAMES = ("v_scale", "trq_scale", "brk_scale", "grade_scale", "alt_scale", "s_a")
 
 
-def momentum_balance(grade: Any = None, drive: Any = None, road: Any = None, brake: Any = None,
-                     residual: Any = None, *, backbone: Any = None) -> Any:
+def momentum_balance(streams: Mapping[str, Any], backbone: Any = None) -> Any:
     """Eq. (18): a_hat = (-M g h'(s) + F_drive - F_road - F_brake + F_res) / M.
 
-    Every argument is already a force divided by M (see `channels`); a disabled channel is None.
-    With `residual=None` this is the structured backbone a_FIR of eq. (21)/(38). Stage 2 passes a
-    frozen, already evaluated backbone as `backbone` (= a_FIR) instead of its four channels, which
-    is eq. (43): a_hat = a_FIR + Delta a_res. The arguments may be nnodely streams, tensors, arrays
-    or numbers: the exported evaluators fold their linear parts through this same function.
+    a_hat = sum over the registered channel kinds c of sign_c * streams[c], in the order of eq. (18);
+    every stream is already a force divided by M (see `channels`), and a channel that is missing
+    or None is left out. Without the residual this is the structured backbone a_FIR of eq. (21)/(38).
+    Stage 2 passes a frozen, already evaluated backbone as `backbone` (= a_FIR) instead of the
+    backbone channels, which is eq. (43): a_hat = a_FIR + Delta a_res. The streams may be nnodely
+    streams, tensors, arrays or numbers: the fused evaluator folds its linear parts through this
+    same function.
     """
-    if backbone is not None and any(t is not None for t in (grade, drive, road, brake)):
+    order = [k for k in registry.kinds() if k.backbone]
+    if backbone is not None and any(streams.get(k.name) is not None for k in order):
         raise ValueError("momentum_balance: give the backbone channels or a precomputed backbone, not both")
-    signed_terms = [(+1, grade), (+1, drive), (-1, road), (-1, brake), (+1, backbone), (+1, residual)]
+    signed_terms = [(k.sign, streams.get(k.name)) for k in order] + [(+1, backbone)]
+    signed_terms += [(k.sign, streams.get(k.name)) for k in registry.kinds() if not k.backbone]
     total = None
     for sign, term in signed_terms:
         if term is None:
@@ -43,11 +47,6 @@ def momentum_balance(grade: Any = None, drive: Any = None, road: Any = None, bra
         else:
             total = total + term if sign > 0 else total - term
     return total
-
-
-def balance_signs(channels: tuple[str, ...] = ("grade", "drive", "road", "brake", "residual")) -> dict[str, float]:
-    """The sign with which each channel enters eq. (18), read off `momentum_balance` itself."""
-    return {c: float(momentum_balance(**{c: 1.0})) for c in channels}
 
 
 @dataclass
@@ -71,12 +70,8 @@ class VehicleModel:
 
     def parameter_values(self) -> dict[str, np.ndarray]:
         """Current parameter values (the live torch tensors) as float64 arrays of the declared shapes."""
-        live = self.modely._model.all_parameters
-        return {n: live[n].detach().cpu().double().numpy().reshape(info.shape).copy() for n, info in self.params.items()}
-
-    @property
-    def backbone_channels(self) -> list[str]:
-        return [n for n in ("drive", "road", "brake", "grade") if n in self.channels]
+        live = nnadapter.live_parameters(self.modely)
+        return {n: live[n].reshape(info.shape) for n, info in self.params.items()}
 
     @property
     def input_names(self) -> list[str]:
@@ -84,6 +79,7 @@ class VehicleModel:
         return [n for n in self.windows if n != TARGET]
 
 
+@nnadapter.quietly
 def build_vehicle(
     spec: ModelSpec,
     scales: Mapping[str, float],
@@ -115,30 +111,19 @@ def build_vehicle(
         alt=nn.Input("alt", dimensions=ch.N_ALT_WINDOW) if spec.grade.mode == "local_window" and (grade_mode or wants_alt) else None,
         scale=scale,
         init=init,
+        seed=seed,
     )
-    built: dict[str, ch.Channel] = {}
-    if spec.drive.enabled:
-        built["drive"] = ch.drive_channel(ctx)
-    if spec.road.enabled:
-        built["road"] = ch.road_channel(ctx)
-    if spec.brake.enabled:
-        built["brake"] = ch.brake_channel(ctx)
-    if spec.grade.enabled:
-        built["grade"] = ch.grade_channel(ctx)
-    if spec.residual.enabled:
-        built["residual"] = ch.residual_channel(ctx, seed)
-
-    def stream(name: str) -> Any:
-        return built[name].stream if name in built else None
-
-    a_fir = momentum_balance(stream("grade"), stream("drive"), stream("road"), stream("brake"))
-    a_hat = momentum_balance(stream("grade"), stream("drive"), stream("road"), stream("brake"), stream("residual"))
+    kinds = registry.present(spec)
+    built: dict[str, ch.Channel] = {k.name: k.build(ctx) for k in kinds}
+    streams = {n: c.stream for n, c in built.items()}
+    a_fir = momentum_balance({k.name: streams[k.name] for k in kinds if k.backbone})
+    a_hat = momentum_balance(streams)
 
     m = nn.Modely(visualizer=None, seed=seed, workspace=workspace)
-    backbone_outputs = [nn.Output("a_fir", a_fir)] + [nn.Output(OUTPUTS[n], built[n].stream) for n in built if n != "residual"]
-    m.addModel("backbone", backbone_outputs)
-    if "residual" in built:
-        m.addModel("residual", [nn.Output("a_res", built["residual"].stream)])
+    m.addModel("backbone", [nn.Output("a_fir", a_fir)] + [nn.Output(k.output, streams[k.name]) for k in kinds if k.backbone])
+    for k in kinds:
+        if not k.backbone:
+            m.addModel(k.name, [nn.Output(k.output, streams[k.name])])
     m.addModel("full", [nn.Output("a_hat", a_hat)])
     if with_losses:
         target = nn.Input(TARGET).last()
@@ -147,7 +132,7 @@ def build_vehicle(
         if "residual" in built:
             add_residual_losses(m, a_hat, built["residual"].stream, s_a, target)
     m.neuralizeModel(spec.vehicle.sample_time_s)
-    return VehicleModel(spec, dict(scales), m, built, nn_input_windows(m), with_losses)
+    return VehicleModel(spec, dict(scales), m, built, nnadapter.input_windows(m), with_losses)
 
 
 def add_residual_losses(m: Any, a_hat: Any, residual: Any, s_a: Any, target: Any) -> None:
@@ -160,7 +145,3 @@ def add_residual_losses(m: Any, a_hat: Any, residual: Any, s_a: Any, target: Any
 def _res_uses(spec: ModelSpec, feature_prefix: str) -> bool:
     return spec.residual.enabled and any(f.startswith(feature_prefix) for f in spec.residual.features)
 
-
-def nn_input_windows(modely: Any) -> dict[str, int]:
-    """Samples per window of every graph input, as nnodely resolved them at neuralization."""
-    return {name: int(d["ntot"]) for name, d in modely._model_def["Inputs"].items()}

@@ -97,7 +97,7 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
         "vel": prep.drive.column("vel")[ends],
         "acc_corrected": prep.acc_bar[ends],
         "a_hat": out["a_hat"], "a_fir": out["a_fir"],
-        **{f"F_{name}_N": getattr(F, name) for name in ("drive", "road", "brake", "grade", "residual")},
+        **{f"F_{name}_N": f for name, f in F.channels.items()},
         "flag_unfitted_gear": flag.astype(int),
         "flag_outside_training_range": outside.astype(int),
     })

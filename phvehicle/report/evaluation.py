@@ -11,10 +11,10 @@ from phvehicle.datasets.windows import contiguous_runs
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.freerun import free_run
 from phvehicle.models.postprocess import diagnostics, forces
+from phvehicle.models.registry import kind, kinds
 from phvehicle.models.vehicle import VehicleModel
 
 HORIZON_S = 10.0
-TRUE_FORCES = {"drive": "true_F_drive", "road": "true_F_road", "brake": "true_F_brake", "grade": "true_F_grade"}
 
 
 def rmse(pred: np.ndarray, target: np.ndarray) -> float:
@@ -60,7 +60,8 @@ def truth_comparison(vm: VehicleModel, prep: Prepared, ends: np.ndarray, outputs
                      values: Mapping[str, np.ndarray]) -> dict[str, Any] | None:
     """Against the simulator's ground truth: coast-down A and C, and each channel force in N."""
     frame, truth = prep.drive.frame, prep.drive.truth or {}
-    if not any(c in frame.columns for c in TRUE_FORCES.values()):
+    true_forces = {k.name: k.truth for k in kinds() if k.truth}
+    if not any(c in frame.columns for c in true_forces.values()):
         return None
     M = vm.spec.mass
     F = forces(outputs, M)
@@ -71,10 +72,9 @@ def truth_comparison(vm: VehicleModel, prep: Prepared, ends: np.ndarray, outputs
         out["road_load_A_rel_error"] = (A - A_true) / A_true
     if C_true and C is not None:
         out["road_load_C_rel_error"] = (C - C_true) / C_true
-    for name, column in TRUE_FORCES.items():
-        if column in frame.columns and f"a_{name}" in outputs:
-            model = getattr(F, name)
-            out[f"F_{name}_rmse_N"] = rmse(model, frame[column].to_numpy()[ends])
+    for name, column in true_forces.items():
+        if column in frame.columns and kind(name).output in outputs:
+            out[f"F_{name}_rmse_N"] = rmse(F[name], frame[column].to_numpy()[ends])
     if "true_acc" in frame.columns:
         out["acc_rmse_vs_true_acc"] = rmse(outputs["a_hat"], frame["true_acc"].to_numpy()[ends])
         out["acc_fir_rmse_vs_true_acc"] = rmse(outputs["a_fir"], frame["true_acc"].to_numpy()[ends])
@@ -114,7 +114,8 @@ def _fast_predict(vm: VehicleModel) -> Any:
     the graph), or by the graph when the fused folding does not cover the spec."""
     import torch
 
-    from phvehicle.models.export import ExportError, fused_model
+    from phvehicle.models.export import ExportError
+    from phvehicle.models.fused import fused_model
 
     try:
         return fused_model(vm, torch.float64).predict_a_hat

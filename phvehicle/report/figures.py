@@ -47,14 +47,6 @@ COLORS = {
     "U": "tab:orange",
     "H": "black",
 }
-FORCE_ALIASES = {"res": ("residual",)}  # PlotData docs say "res"; the graph channel is called "residual"
-FORCE_STYLE = {  # key in PlotData.forces -> (label, sign applied for plotting, colour, linestyle)
-    "drive": (r"$F_\mathrm{drive}$", 1.0, "tab:purple", "-"),
-    "road": (r"$-F_\mathrm{road}$", -1.0, "tab:brown", "-"),
-    "brake": (r"$-F_\mathrm{brake}$", -1.0, "tab:orange", "-"),
-    "grade": (r"$F_\mathrm{grade}$", 1.0, "tab:olive", "-"),
-    "res": (r"$F_\mathrm{res}$", 1.0, "tab:pink", "--"),
-}
 STAGE_TITLES = {"select": "epoch selection (fit 0-30 km, monitor 30-36 km)",
                 "final": "final residual (0-36 km)", "blackbox": "black-box baseline"}
 
@@ -154,15 +146,6 @@ def _rmse_label(name: str, pred: np.ndarray | None, target: np.ndarray, v: np.nd
         pred, target = np.asarray(pred)[moving], np.asarray(target)[moving]
     r = _rmse(pred, target)
     return f"{name}: RMSE {r:.4f}" if np.isfinite(r) else name
-
-
-def _force(forces: dict[str, np.ndarray], key: str) -> np.ndarray | None:
-    """forces[key], accepting an F_ prefix and the aliases of FORCE_ALIASES."""
-    for k in (key, *FORCE_ALIASES.get(key, ())):
-        for name in (k, "F_" + k):
-            if forces.get(name) is not None:
-                return forces[name]
-    return None
 
 
 def _figure(w: float, h: float, *, left: float = 0.75, right: float = 0.2, top: float = 0.4, bottom: float = 0.5,
@@ -286,21 +269,23 @@ def fig_forces(pd: PlotData) -> Figure:
     M = float(pd.mass)
     fig = _figure(8.0, 5.4, hspace=0.3)
     ax, axs = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    from phvehicle.models.registry import kinds  # the channels' signs and styles
+
     total = np.zeros(len(t))
     present = []
-    for key, (label, sign, color, ls) in FORCE_STYLE.items():
-        F = _force(pd.forces, key)
+    for k in kinds():
+        F = pd.forces.get(k.name)
         if F is None:
             continue
-        y = sign * np.asarray(F, dtype=float)[sl]
+        y = k.sign * np.asarray(F, dtype=float)[sl]
         total += np.nan_to_num(y)
-        present.append(key)
-        ax.plot(t, y, color=color, ls=ls, lw=1.1, label=label)
+        present.append(k.name)
+        ax.plot(t, y, color=k.color, ls=k.linestyle, lw=1.1, label=k.plot_label())
     ax.axhline(0.0, color="0.5", lw=0.6)
     ax.set_ylabel("force [N]")
     ax.set_title("Force channels (signed as they enter $M\\hat a$): drive supplies, road and brake dissipate")
     ax.legend(loc="best", ncol=3)
-    missing = [k for k in FORCE_STYLE if k not in present]
+    missing = [k.name for k in kinds() if k.name not in present]
     if missing:
         _note(ax, "channel(s) not in the model: " + ", ".join(missing), "lower right")
 

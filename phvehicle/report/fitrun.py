@@ -9,8 +9,9 @@ from typing import Any, Callable
 import numpy as np
 
 from phvehicle.datasets.preprocessing import integrate, summary
-from phvehicle.models import export
+from phvehicle.models import export, fused
 from phvehicle.models.postprocess import storage
+from phvehicle.models.registry import kind, kinds
 from phvehicle.models.spec import spec_to_toml
 from phvehicle.report import evaluation as ev
 from phvehicle.report.markdown import render_report
@@ -40,6 +41,11 @@ def parameters_block(result: FitResult) -> dict[str, Any]:
     if "wg" in v:
         out["grade_window_weights"] = np.ravel(v["wg"]).tolist()
         out["grade_window_bias"] = float(np.ravel(v["bg"])[0])
+    shown = {"c0", "c1", "c2", "wb", "wg", "bg"} | {f"wd_g{g}" for g in spec.drive.gears}
+    for name, info in result.model.params.items():  # the backbone parameters of any further channel kind
+        if name not in shown and name in v and info.constraint != "zero" and kind(info.channel).backbone:
+            x = np.ravel(v[name])
+            out[name] = float(x[0]) if x.size == 1 else x.tolist()
     out["kernel_units"] = "m/s^2 per unit normalised command, index 0 = oldest tap"
     out["normalisation"] = dict(result.prep.scales)
     return out
@@ -140,7 +146,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     export.export_torch(infer, paths.export)
     export.export_onnx(infer, paths.export)
     try:
-        export.export_fused(infer, paths.export)
+        fused.export_fused(infer, paths.export)
     except export.ExportError as exc:  # a residual feature the folding does not cover: the other exports stand
         warnings.append(f"fused evaluator not exported: {exc}")
     write_text(paths.spec, spec_text)
@@ -209,8 +215,7 @@ def _figures(result: FitResult, paths: RunPaths, out: dict[str, np.ndarray], a_b
     a = prep.acc_bar[run]
     M, dt = result.spec.mass, prep.drive.dt
     st = storage(v, prep.altitude[run] if prep.altitude is not None else None, M)
-    keys = {"drive": "a_drive", "road": "a_road", "brake": "a_brake", "grade": "a_grade", "residual": "a_res"}
-    forces = {k: M * o[name] for k, name in keys.items() if name in o}
+    forces = {k.name: M * o[k.output] for k in kinds() if k.output in o}
     vals = result.values
     history = {"select": {"train": result.history_select.train.get("fit", []),
                           "monitor": result.history_select.val.get("fit", [])},

@@ -122,9 +122,9 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
     if truth:
         lines += ["", "## Against the simulator's ground truth (validation)", "",
                   "| channel | RMSE [N] |", "|---|---|"]
-        for k in ("drive", "road", "brake", "grade"):
-            if f"F_{k}_rmse_N" in truth:
-                lines.append(f"| F_{k} | {_f(truth[f'F_{k}_rmse_N'], '.1f')} |")
+        for key, value in truth.items():  # F_<channel>_rmse_N, one per channel with a truth column
+            if key.startswith("F_") and key.endswith("_rmse_N"):
+                lines.append(f"| {key[:-len('_rmse_N')]} | {_f(value, '.1f')} |")
     if m.get("notes"):
         lines += ["", "## Model resolved from the data", ""] + [f"- {n}" for n in m["notes"]]
     if m.get("warnings"):

@@ -14,8 +14,9 @@ class PlotData:
     - `t` [s], `v` [m/s]: time and measured speed at the validation window ends (contiguous run).
     - `a_meas`: corrected measured acceleration a_bar [m/s^2]; `a_hat`: proposed model; `a_fir`:
       structured FIR baseline; `a_bb`: black-box baseline (or None).
-    - `forces`: channel forces [N] keyed drive, road, brake, grade, residual (magnitudes of road and
-      brake; they enter eq. (18) with a minus sign).
+    - `forces`: channel forces [N] keyed by channel kind (`models.registry`: grade, drive, road, brake,
+      residual, ...), as the channel streams give them (magnitudes of road and brake; the figure applies
+      each kind's sign in eq. 18).
     - `K`, `U`, `H`: measured storage [J] (U and H are None without an altitude profile).
     - `kernels`: gear -> driveline FIR kernel (n_h,), index 0 = oldest tap; `brake_kernel` (n_h,) or None.
       Kernels are in acceleration units per unit normalised command [m/s^2].

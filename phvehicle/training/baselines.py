@@ -14,14 +14,16 @@ import numpy as np
 
 from phvehicle.models import channels as ch
 from phvehicle.models.features import FEATURE_INPUT, FeatureMap, feature_input
-from phvehicle.models.nn import nn
+from phvehicle.models import nnadapter
+from phvehicle.models.nnadapter import nn
 from phvehicle.models.projected import ProjectedAdam
 from phvehicle.models.spec import ModelSpec
-from phvehicle.models.vehicle import TARGET, VehicleModel, nn_input_windows
+from phvehicle.models.vehicle import TARGET, VehicleModel
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_table, train
 
 
+@nnadapter.quietly
 def build_blackbox(spec: ModelSpec, scales: dict[str, float], dim: int, seed: int) -> VehicleModel:
     """a_bb = MLP(z_k) over the residual's features (`features.FeatureMap`, `dim` columns) with its
     hidden sizes; one loss 'bb' (normalised MSE)."""
@@ -34,7 +36,7 @@ def build_blackbox(spec: ModelSpec, scales: dict[str, float], dim: int, seed: in
     m.addMinimize("bb", out / s_a, nn.Input(TARGET).last() / s_a, "mse")
     m.neuralizeModel(spec.vehicle.sample_time_s)
     channel = ch.Channel("blackbox", out, params, (FEATURE_INPUT,))
-    return VehicleModel(spec, dict(scales), m, {"blackbox": channel}, nn_input_windows(m))
+    return VehicleModel(spec, dict(scales), m, {"blackbox": channel}, nnadapter.input_windows(m))
 
 
 def train_blackbox(bb: VehicleModel, train_names: list[str], val_names: list[str], cfg: TrainConfig,

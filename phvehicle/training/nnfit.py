@@ -8,7 +8,8 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from phvehicle.datasets.windows import contiguous_runs
-from phvehicle.models.nn import nn
+from phvehicle.models import nnadapter
+from phvehicle.models.nnadapter import nn
 
 Progress = Callable[[str, int, float, float | None, float | None], None]
 
@@ -34,26 +35,18 @@ def load_table(modely: Any, name: str, columns: Mapping[str, np.ndarray]) -> lis
     a value or one row of z per window) as the nnodely dataset `name`.
 
     nnodely's `loadData` converts an input of dimension > 1 through a Python list of every value
-    (`np.array(x.tolist())`), ~30 bytes per number: 1.7 GB and seconds for z at 16x the default drive.
-    So nnodely loads the first two windows itself (its checks and bookkeeping), and the arrays it
-    would have built, [N, 1, dim] float64, are then put in place of that stub.
+    (~30 bytes per number: 1.7 GB and seconds for z at 16x the default drive), so tables of more than
+    one row go through `nnadapter.load_windows_fast`, which leaves nnodely with the same arrays.
     """
     n = {len(v) for v in columns.values()}
     if len(n) != 1:
         raise ValueError(f"dataset {name}: columns of different lengths {sorted(n)}")
     (rows,) = n
-    inputs = modely._model_def["Inputs"]
-    if any(int(inputs[k]["ntot"]) != 1 for k in columns) or rows < 2:
+    windows = nnadapter.input_windows(modely)
+    if any(windows[k] != 1 for k in columns) or rows < 2:
         modely.loadData(name, {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()})
-        return [name]
-    modely.loadData(name, {k: np.asarray(v[:2], dtype=np.float64) for k, v in columns.items()})
-    for k, v in columns.items():
-        stub = modely._data[name][k]
-        full = np.asarray(v, dtype=np.float64).reshape(rows, 1, -1)
-        if full.shape[1:] != stub.shape[1:]:
-            raise ValueError(f"dataset {name}: input '{k}' has shape {full.shape[1:]}, nnodely expects {stub.shape[1:]}")
-        modely._data[name][k] = full
-    modely._num_of_samples[name] = rows
+    else:
+        nnadapter.load_windows_fast(modely, name, columns)
     return [name]
 
 
@@ -105,19 +98,19 @@ def train(modely: Any, *, models: str, train_names: Sequence[str], val_names: Se
 
     try:
         n_val = list(val_names) if val_names else None
-        modely.trainModel(
-            models=models, train_dataset=list(train_names), validation_dataset=n_val,
-            num_of_epochs=epochs, train_batch_size=batch, val_batch_size=65536, lr=lr,
-            optimizer=optimizer, add_optimizer_defaults={"weight_decay": weight_decay},
-            minimize_gain=dict(gains), shuffle_data=True, early_stopping=stop, select_model=select_model,
-        )
+        with nnadapter.quiet():
+            modely.trainModel(
+                models=models, train_dataset=list(train_names), validation_dataset=n_val,
+                num_of_epochs=epochs, train_batch_size=batch, val_batch_size=65536, lr=lr,
+                optimizer=optimizer, add_optimizer_defaults={"weight_decay": weight_decay},
+                minimize_gain=dict(gains), shuffle_data=True, early_stopping=stop, select_model=select_model,
+            )
     finally:
         modely.visualizer = old
-    losses = modely._training
     hist = History()
-    for key, d in losses.items():
-        hist.train[key] = [float(x) for x in d.get("train", [])]
+    for key, d in nnadapter.loss_history(modely).items():
+        hist.train[key] = d.get("train", [])
         if "val" in d:
-            hist.val[key] = [float(x) for x in d["val"]]
+            hist.val[key] = d["val"]
     hist.epochs_run = len(hist.train.get(watch, []))
     return hist

@@ -21,6 +21,7 @@ from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.features import FeatureMap
 from phvehicle.models.postprocess import clamp_parameters
+from phvehicle.models.registry import kind
 from phvehicle.models.resolve import complete_drive, resolve_spec
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
@@ -87,7 +88,7 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
             progress: Progress | None) -> tuple[dict[str, np.ndarray], stage1.Stage1Result | None]:
     """Backbone values on the given windows, by bounded least squares or by projected gradient."""
     series = prep.series()
-    infos = {n: i for n, i in vm_template.params.items() if i.channel != "residual"}
+    infos = {n: i for n, i in vm_template.params.items() if kind(i.channel).backbone}
     gear = series["gear"][ends] if "gear" in series else None
     regressors = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
     if cfg.stage1 == "lsq":

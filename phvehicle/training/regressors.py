@@ -1,8 +1,10 @@
 """Stage-1 regressors Phi_FIR of eq. (40), built from the same windows the graph sees.
 
-Column order follows the graph's parameters: the gear kernels wd_g<G> (active only in their gear),
-the road terms (-1, -v~, -v~^2), the brake kernel (-b~ window) and, in local_window grade mode, the
-altitude-window weights and their bias. A profile grade is a fixed term moved to the target side.
+Phi = sum over the backbone channel kinds c of sign_c Phi_c (`registry`): each kind gives the
+columns of its parameters, in the graph's order (the gear kernels wd_g<G>, active only in their gear;
+the road terms 1, v~, v~^2; the brake window; in local_window grade mode the altitude-window weights
+and their bias), and a fixed term for a channel without parameters (a profile grade, moved to the
+target side).
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from phvehicle.datasets.windows import make_windows
-from phvehicle.models.channels import G, ParamInfo
+from phvehicle.models.channels import ParamInfo
+from phvehicle.models.registry import kind, present
 from phvehicle.models.spec import ModelSpec
 
 
@@ -26,7 +29,7 @@ class Regression:
 
     def unpack(self, theta: np.ndarray, infos: dict[str, ParamInfo]) -> dict[str, np.ndarray]:
         """theta -> backbone parameter values in their declared shapes (the neutral kernel is zero)."""
-        out = {name: np.zeros(info.shape) for name, info in infos.items() if info.channel != "residual"}
+        out = {name: np.zeros(info.shape) for name, info in infos.items() if kind(info.channel).backbone}
         for name, sl in self.blocks.items():
             out[name] = theta[sl].reshape(infos[name].shape)
         return out
@@ -41,41 +44,21 @@ class Regression:
 def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[str, np.ndarray],
                         ends: np.ndarray) -> Regression:
     """Phi_FIR and the fixed term at the window ends `ends` (eq. 40)."""
-    n_h = spec.n_h
-    sizes = {"vel": 1}
-    if spec.drive.enabled:
-        sizes[spec.drive.input] = n_h
-        sizes["gear"] = 1
-    if spec.brake.enabled:
-        sizes[spec.brake.input] = n_h
-    if spec.grade.enabled:
-        sizes["grade" if spec.grade.mode == "profile" else "alt"] = 1
+    kinds = [k for k in present(spec) if k.backbone]
+    sizes: dict[str, int] = {}
+    for k in kinds:
+        sizes.update(k.regressor_windows(spec))
     w = make_windows(series, sizes, ends)
     cols: list[np.ndarray] = []
     blocks: dict[str, slice] = {}
-
-    def add(name: str, block: np.ndarray) -> None:
-        start = sum(c.shape[1] for c in cols)
-        cols.append(block)
-        blocks[name] = slice(start, start + block.shape[1])
-
-    if spec.drive.enabled:
-        t = w[spec.drive.input][:, :, 0] / scales["trq_scale"]
-        gear = w["gear"][:, 0, 0]
-        for g in spec.drive.gears:
-            add(f"wd_g{g}", t * (np.rint(gear) == g)[:, None])
-    if spec.road.enabled:
-        v = w["vel"][:, 0, 0] / scales["v_scale"]
-        power = {"c0": 0, "c1": 1, "c2": 2}
-        for term in spec.road.terms:
-            add(term, -(v ** power[term])[:, None])
-    if spec.brake.enabled:
-        add("wb", -w[spec.brake.input][:, :, 0] / scales["brk_scale"])
     fixed = np.zeros(len(ends))
-    if spec.grade.enabled and spec.grade.mode == "profile":
-        fixed = -G * w["grade"][:, 0, 0]
-    elif spec.grade.enabled:
-        add("wg", w["alt"][:, 0, :] / scales["alt_scale"])
-        add("bg", np.ones((len(ends), 1)))
+    for k in kinds:
+        pieces, fixed_c = k.regressors(spec, w, scales)
+        for name, block in pieces:
+            start = sum(c.shape[1] for c in cols)
+            cols.append(block if k.sign > 0 else -block)
+            blocks[name] = slice(start, start + block.shape[1])
+        if fixed_c is not None:
+            fixed = fixed + (fixed_c if k.sign > 0 else -fixed_c)
     phi = np.hstack(cols) if cols else np.zeros((len(ends), 0))
     return Regression(phi, fixed, blocks)

@@ -1,0 +1,256 @@
+"""The registry of force-channel kinds: what every part of the package needs to know about a channel.
+
+A channel of eq. (15) is one `ChannelKind`: its spec table, its graph builder (`channels`), the sign
+with which it enters eq. (18), its graph output, its force symbol, its stage-1 regressor block
+Phi_c (eq. 40), its fold into the fused evaluator and its presentation (plot style, energy key,
+simulator truth column). `momentum_balance`, `model show`, stage 1, the fused evaluator, the
+diagnostics, the figures, `predict` and the report all iterate `kinds()`; none names a channel.
+
+Adding a channel = one builder + one `register(ChannelKind(...))` + one spec dataclass (its TOML
+table). tests/test_model.py::test_toy_channel does exactly that and finds the channel everywhere.
+
+Regressor blocks and folds describe the channel's *stream* (F_c / M, the magnitude for road and
+brake); the callers apply `sign`, so Phi = sum_c sign_c Phi_c and a_FIR = sum_c sign_c a_c.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator, Mapping
+
+import numpy as np
+
+from phvehicle.models import channels as ch
+from phvehicle.models.spec import BrakeSpec, DriveSpec, GradeSpec, ModelSpec, ResidualSpec, RoadSpec
+
+ROAD_POWER = {"c0": 0, "c1": 1, "c2": 2}
+
+
+@dataclass(frozen=True)
+class Fold:
+    """A backbone channel in the fused evaluator: a_c = u @ cols[:, g] + const + v2 v_k^2.
+
+    `cols` is [n_u, 1] or, for a gear-scheduled channel, [n_u, n_gear_centers] (column g is used when
+    the newest gear sample is in center g); v_k is the newest raw speed sample."""
+
+    cols: np.ndarray
+    const: float = 0.0
+    v2: float | None = None  # None: no quadratic term (the evaluator then needs no speed index)
+
+
+@dataclass(frozen=True)
+class FoldContext:
+    """What a fold needs: the live parameters (float64), the scales as the graph holds them
+    (float32-rounded), and `rows(input, first, count)`, the u indices of window samples
+    [ntot - first, ntot - first + count) of a 1-dim input; `last_row(input)` indexes the newest
+    sample of a multi-dim input."""
+
+    spec: ModelSpec
+    params: Mapping[str, np.ndarray]
+    scales: Mapping[str, float]
+    n_u: int
+    n_centers: int
+    rows: Callable[[str, int, int], np.ndarray]
+    last_row: Callable[[str], slice]
+    has_input: Callable[[str], bool]
+
+
+@dataclass(frozen=True)
+class ChannelKind:
+    """One kind of force channel (see the module docstring)."""
+
+    name: str  # channel name and spec table ([drive])
+    sign: int  # +1 or -1 in eq. (18)
+    output: str  # graph output, a_<...> = F_c / M
+    label: Callable[[ModelSpec], str]  # force symbol in eq. (18) as `model show` prints it
+    table: type  # the spec table's frozen dataclass (fields with defaults, including `enabled`)
+    build: Callable[[ch.GraphInputs], ch.Channel]
+    columns: Callable[[ModelSpec], dict[str, str]]  # drive columns it reads -> what for (`check_drive`)
+    backbone: bool = True  # part of a_FIR (eq. 21/38) and of stage 1; False: the residual
+    port: bool = True  # part of the port input u_theta (eq. 15); False: the storage (grade) channel
+    dissipative: bool = False  # v F_c >= 0 is certified (eq. 26): counted in the violations
+    regressor_windows: Callable[[ModelSpec], dict[str, int]] | None = None  # input -> samples for Phi_c
+    regressors: Callable[[ModelSpec, Mapping[str, np.ndarray], Mapping[str, float]],
+                         tuple[list[tuple[str, np.ndarray]], np.ndarray | None]] | None = None
+    fold: Callable[[FoldContext], Fold] | None = None  # backbone kinds; the residual folds in `fused`
+    energy: str | None = None  # metrics.json energy key, <energy>_kWh (None: counted as storage)
+    truth: str | None = None  # the simulator's ground-truth force column
+    tex: str = ""  # force symbol for figures (mathtext, without $)
+    color: str = "0.4"
+    linestyle: str = "-"
+
+    def plot_label(self) -> str:
+        """The figure label, signed as the force enters M a_hat."""
+        return f"${'-' if self.sign < 0 else ''}{self.tex}$"
+
+
+_KINDS: dict[str, ChannelKind] = {}
+
+
+def kinds() -> tuple[ChannelKind, ...]:
+    """Every registered kind in the order of eq. (18): the backbone kinds as registered, then the residual."""
+    return tuple(sorted(_KINDS.values(), key=lambda k: not k.backbone))
+
+
+def kind(name: str) -> ChannelKind:
+    return _KINDS[name]
+
+
+def present(spec: ModelSpec) -> tuple[ChannelKind, ...]:
+    """The kinds `spec` enables."""
+    return tuple(k for k in kinds() if spec.table(k.name).enabled)
+
+
+def register(k: ChannelKind) -> ChannelKind:
+    if k.name in _KINDS or k.name == "vehicle":
+        raise ValueError(f"channel kind '{k.name}' is already registered")
+    if k.sign not in (1, -1):
+        raise ValueError(f"channel kind '{k.name}': sign must be +1 or -1, got {k.sign}")
+    if any(o.output == k.output for o in _KINDS.values()):
+        raise ValueError(f"channel kind '{k.name}': output '{k.output}' is taken")
+    _KINDS[k.name] = k
+    return k
+
+
+@contextlib.contextmanager
+def registered(k: ChannelKind) -> Iterator[ChannelKind]:
+    """`register(k)` for the duration of a block (tests and experiments)."""
+    register(k)
+    try:
+        yield k
+    finally:
+        _KINDS.pop(k.name, None)
+
+
+# --------------------------------------------------------------------------------------------------
+# grade: a_h = -g h'(s), eq. (33), or a learned map of the local altitude window
+
+
+def _grade_columns(spec: ModelSpec) -> dict[str, str]:
+    return {"alt" if spec.grade.mode == "profile" else "alt1..alt21": f"grade ({spec.grade.mode})"}
+
+
+def _grade_windows(spec: ModelSpec) -> dict[str, int]:
+    return {"grade" if spec.grade.mode == "profile" else "alt": 1}
+
+
+def _grade_regressors(spec, w, scales):
+    if spec.grade.mode == "profile":
+        return [], -ch.G * w["grade"][:, 0, 0]
+    n = len(w["alt"])
+    return [("wg", w["alt"][:, 0, :] / scales["alt_scale"]), ("bg", np.ones((n, 1)))], None
+
+
+def _grade_fold(fc: FoldContext) -> Fold:
+    cols = np.zeros((fc.n_u, 1))
+    if fc.spec.grade.mode == "profile":
+        cols[fc.rows("grade", 1, 1), 0] = float(np.float32(-ch.G))
+        return Fold(cols)
+    cols[fc.last_row("alt"), 0] = fc.params["wg"].reshape(-1) / fc.scales["alt_scale"]
+    return Fold(cols, const=float(fc.params["bg"].reshape(-1)[0]))
+
+
+# --------------------------------------------------------------------------------------------------
+# drive: a_drive = w_d^(G_k)T T~_k^[n_h], eq. (29), gear-scheduled
+
+
+def _drive_columns(spec: ModelSpec) -> dict[str, str]:
+    return {spec.drive.input: "drive", "gear": "drive"}
+
+
+def _drive_windows(spec: ModelSpec) -> dict[str, int]:
+    return {spec.drive.input: spec.n_h, "gear": 1}
+
+
+def _drive_regressors(spec, w, scales):
+    t = w[spec.drive.input][:, :, 0] / scales["trq_scale"]
+    gear = w["gear"][:, 0, 0]
+    return [(f"wd_g{g}", t * (np.rint(gear) == g)[:, None]) for g in spec.drive.gears], None
+
+
+def _drive_fold(fc: FoldContext) -> Fold:
+    n_h, centers = fc.spec.n_h, ch.gear_centers(fc.spec)
+    cols = np.zeros((fc.n_u, len(centers)))
+    r = fc.rows(fc.spec.drive.input, n_h, n_h)
+    for j, g in enumerate(centers):
+        cols[r, j] = fc.params[f"wd_g{g}"].reshape(n_h) / fc.scales["trq_scale"]
+    return Fold(cols)
+
+
+# --------------------------------------------------------------------------------------------------
+# road: a_road = c0 + c1 v~ + c2 v~^2 >= 0, eq. (30)
+
+
+def _road_windows(spec: ModelSpec) -> dict[str, int]:
+    return {"vel": 1}
+
+
+def _road_regressors(spec, w, scales):
+    v = w["vel"][:, 0, 0] / scales["v_scale"]
+    return [(t, (v ** ROAD_POWER[t])[:, None]) for t in spec.road.terms], None
+
+
+def _road_fold(fc: FoldContext) -> Fold:
+    c = {ROAD_POWER[t]: float(fc.params[t].reshape(-1)[0]) for t in fc.spec.road.terms}
+    vs = fc.scales["v_scale"]
+    cols = np.zeros((fc.n_u, 1))
+    cols[fc.rows("vel", 1, 1), 0] = c.get(1, 0.0) / vs
+    return Fold(cols, const=c.get(0, 0.0), v2=c.get(2, 0.0) / vs ** 2)
+
+
+# --------------------------------------------------------------------------------------------------
+# brake: a_brake = w_b^T b~_k^[n_h], w_b >= 0, eq. (31)
+
+
+def _brake_windows(spec: ModelSpec) -> dict[str, int]:
+    return {spec.brake.input: spec.n_h}
+
+
+def _brake_regressors(spec, w, scales):
+    return [("wb", w[spec.brake.input][:, :, 0] / scales["brk_scale"])], None
+
+
+def _brake_fold(fc: FoldContext) -> Fold:
+    cols = np.zeros((fc.n_u, 1))
+    cols[fc.rows(fc.spec.brake.input, fc.spec.n_h, fc.spec.n_h), 0] = fc.params["wb"].reshape(-1) / fc.scales["brk_scale"]
+    return Fold(cols)
+
+
+# --------------------------------------------------------------------------------------------------
+# residual: Delta a_res = B tanh(f(z_k)), eq. (43)
+
+RESIDUAL_COLUMNS = {"drive_history": lambda s: s.drive.input, "drive_increments": lambda s: s.drive.input,
+                    "brake_history": lambda s: s.brake.input, "gear_onehot": lambda s: "gear",
+                    "altitude": lambda s: "alt" if s.grade.mode == "profile" else "alt1..alt21"}
+
+
+def _residual_columns(spec: ModelSpec) -> dict[str, str]:
+    """The residual (and the black box) read their feature histories too."""
+    out: dict[str, str] = {}
+    for f in spec.residual.features:
+        if f in RESIDUAL_COLUMNS:
+            out.setdefault(RESIDUAL_COLUMNS[f](spec), f"residual ({f})")
+    return out
+
+
+for _k in (
+    ChannelKind("grade", +1, "a_grade",
+                lambda s: "-M g h'(s)" if s.grade.mode == "profile" else "M a_geom(alt1..alt21)",
+                GradeSpec, ch.grade_channel, _grade_columns, port=False,
+                regressor_windows=_grade_windows, regressors=_grade_regressors, fold=_grade_fold,
+                truth="true_F_grade", tex=r"F_\mathrm{grade}", color="tab:olive"),
+    ChannelKind("drive", +1, "a_drive", lambda s: "F_drive", DriveSpec, ch.drive_channel, _drive_columns,
+                regressor_windows=_drive_windows, regressors=_drive_regressors, fold=_drive_fold,
+                energy="drive_supplied", truth="true_F_drive", tex=r"F_\mathrm{drive}", color="tab:purple"),
+    ChannelKind("road", -1, "a_road", lambda s: "F_road", RoadSpec, ch.road_channel, lambda s: {},
+                dissipative=True, regressor_windows=_road_windows, regressors=_road_regressors, fold=_road_fold,
+                energy="road_dissipated", truth="true_F_road", tex=r"F_\mathrm{road}", color="tab:brown"),
+    ChannelKind("brake", -1, "a_brake", lambda s: "F_brake", BrakeSpec, ch.brake_channel,
+                lambda s: {s.brake.input: "brake"}, dissipative=True,
+                regressor_windows=_brake_windows, regressors=_brake_regressors, fold=_brake_fold,
+                energy="brake_dissipated", truth="true_F_brake", tex=r"F_\mathrm{brake}", color="tab:orange"),
+    ChannelKind("residual", +1, "a_res", lambda s: "F_res", ResidualSpec, ch.residual_channel, _residual_columns,
+                backbone=False, energy="residual", tex=r"F_\mathrm{res}", color="tab:pink", linestyle="--"),
+):
+    register(_k)
