@@ -63,15 +63,14 @@ def predict(m: Any, series: dict[str, np.ndarray], ends: np.ndarray) -> np.ndarr
     import torch
 
     from phvehicle.datasets.windows import make_windows
-    from phvehicle.models.vehicle import nn_input_windows
+    from phvehicle.models import nnadapter
 
-    sizes = nn_input_windows(m)
-    module = m._model
-    module.eval()
+    sizes = nnadapter.input_windows(m)
+    nnadapter.torch_module(m).eval()
     out = []
     with torch.no_grad():
         for lo in range(0, len(ends), 16384):
             w = make_windows(series, sizes, ends[lo:lo + 16384])
             x = {k: torch.tensor(v, dtype=torch.float32) for k, v in w.items()}
-            out.append(module(x)[0]["acc_hat"].reshape(-1).double().numpy())
+            out.append(nnadapter.forward(m, x)["acc_hat"].reshape(-1).double().numpy())
     return np.concatenate(out) if out else np.zeros(0)

@@ -230,7 +230,8 @@ def established_worker(a: dict[str, Any]) -> dict[str, Any]:
     from phvehicle.datasets.preprocessing import prepare
     from phvehicle.models.channels import gear_centers
     from phvehicle.models.spec import load_spec
-    from phvehicle.models.vehicle import build_vehicle, nn_input_windows
+    from phvehicle.models import nnadapter
+    from phvehicle.models.vehicle import build_vehicle
     from phvehicle.training.config import TrainConfig
     from phvehicle.training.nnfit import load_runs
     from phvehicle.training.pipeline import protocol_ends
@@ -248,7 +249,7 @@ def established_worker(a: dict[str, Any]) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     m = est.build(gear_centers(spec))
-    hist = max(nn_input_windows(m).values())
+    hist = max(nnadapter.input_windows(m).values())
     train_names = load_runs(m, series, ends.train, hist, "tr_")
     val_names = load_runs(m, series, ends.val, hist, "va_")
     t_build = time.perf_counter() - t0
@@ -268,7 +269,7 @@ def established_worker(a: dict[str, Any]) -> dict[str, Any]:
     y_tr = prep.acc_bar[ends.train]
     rmse_train = float(np.sqrt(np.mean((est.predict(m, series, ends.train) - y_tr) ** 2)))
     t_eval = time.perf_counter() - t0
-    val_curve = [float(x) for x in m._training["acc_error"].get("val", [])]
+    val_curve = nnadapter.loss_history(m)["acc_error"].get("val", [])
     return {
         "samples": drive.n,
         "windows": {"train": int(len(ends.train)), "val": int(len(ends.val))},
@@ -331,10 +332,10 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
     from phvehicle.datasets.embedded import default_drive
     from phvehicle.datasets.preprocessing import prepare
     from phvehicle.datasets.windows import valid_ends
-    from phvehicle.models import export, fused
-    from tracing import trace_standalone
+    from phvehicle.models import export, fused, nnadapter
     from phvehicle.models.evaluate import graph_windows, run_graph
     from phvehicle.report.loadrun import load_run
+    from tracing import trace_standalone
 
     run = Path(a["run"])
     repeats, calls = int(a.get("repeats", 5)), int(a.get("calls", 2000))
@@ -406,7 +407,7 @@ def inference_worker(a: dict[str, Any]) -> dict[str, Any]:
     session = ort.InferenceSession(str(run / "export" / "vehicle.onnx"), sess_options=so,
                                    providers=["CPUExecutionProvider"])
     names = [o.name for o in session.get_outputs()]
-    model = vm.modely._model.eval()
+    model = nnadapter.torch_module(vm.modely).eval()
     thr: dict[str, dict[str, Any]] = {}
 
     min_s = float(a.get("min_s", 0.5))

@@ -154,7 +154,7 @@ def _modules() -> dict[str, str]:
 
 def _resolve(module: str, attr: str) -> bool:
     obj = importlib.import_module(module)
-    if module == "phvehicle.models.nn":
+    if module == "phvehicle.models.nnadapter" and not hasattr(obj, attr.split(".")[0]):
         obj = obj.nn  # nnodely itself
     for part in attr.split("."):
         if part in getattr(obj, "__dataclass_fields__", {}):
