@@ -20,7 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
-from phvehicle.models.vehicle import balance_signs
+from phvehicle.models.registry import kinds
 
 BLOCK_WINDOWS = 600  # 30 s at 20 Hz: longer than the 1.25 s windows and the error's correlation time
 MAX_BLOCKS = 20
@@ -35,12 +35,13 @@ class TripGain:
 
 def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, c0: float) -> TripGain:
     """gamma_k and its jackknife standard deviation from one trip's windows (`outputs` of the graph)."""
-    sign = balance_signs()
+    sign = {k.name: float(k.sign) for k in kinds()}  # as the channels enter eq. (18)
+    output = {k.name: k.output for k in kinds()}
     zeros = np.zeros_like(target)
-    part = lambda name: np.asarray(outputs.get(f"a_{name}", zeros), dtype=np.float64)  # noqa: E731
+    part = lambda name: np.asarray(outputs.get(output[name], zeros), dtype=np.float64)  # noqa: E731
     aero = part("road") - c0
     scaled = sign["drive"] * part("drive") + sign["brake"] * part("brake") + sign["road"] * aero
-    fixed = sign["grade"] * part("grade") + sign["road"] * c0 + sign["residual"] * part("res")
+    fixed = sign["grade"] * part("grade") + sign["road"] * c0 + sign["residual"] * part("residual")
     y = np.asarray(target, dtype=np.float64) - fixed
     n = y.size
     if n < 2 * BLOCK_WINDOWS // 10 or not np.any(scaled):
