@@ -79,11 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("simulate", help="write the synthetic benchmark drive (drive.csv + truth.json)",
-                       description="Simulate the built-in synthetic benchmark with ground-truth forces.")
+                       description="Simulate the built-in synthetic benchmark with ground-truth forces. With "
+                                   "--vehicles/--trips: a fleet, one folder per trip and fleet.json.")
     p.add_argument("--out", type=Path, default=Path("synthetic_drive"), help="output folder (default: synthetic_drive)")
+    p.add_argument("--scenario", choices=["sedan", "ev", "track"], default="sedan",
+                   help="sedan (default: the benchmark car, 20 Hz), ev (single-speed EV, i3-like 10 Hz logger), "
+                        "track (race car, AV-21-like 25 Hz logger)")
     p.add_argument("--seed", type=int, default=7, help="random seed (default 7, the embedded default drive)")
-    p.add_argument("--minutes", type=float, default=50.0, help="drive duration in minutes (default 50)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing drive.csv / truth.json")
+    p.add_argument("--minutes", type=float, default=50.0, help="drive (trip) duration in minutes (default 50)")
+    p.add_argument("--vehicles", type=int, help="fleet: number of vehicles K (varied parameters)")
+    p.add_argument("--trips", type=int, help="fleet: trips per vehicle N (varying payload and weather)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing drive.csv / truth.json / fleet")
 
     p = sub.add_parser("inspect", help="summarise a drive log (format, splits, bias b*, grade)",
                        description="Validate and summarise a data file or folder.")
@@ -177,12 +183,35 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = check_out_dir(args.out)
     if not args.minutes > 0:
         raise ValueError(f"--minutes must be > 0, got {args.minutes}")
+    t0 = time.perf_counter()
+    if args.vehicles is not None or args.trips is not None:
+        return _simulate_fleet(args, out, t0)
     if (out / "drive.csv").exists() and not args.force:
         raise RunError(f"{out / 'drive.csv'}: already exists; use --force to overwrite")
-    t0 = time.perf_counter()
-    sim = simulate(args.seed, args.minutes)
+    sim = simulate(args.seed, args.minutes, args.scenario)
     drive, truth = write_simulation(sim, out)
-    print(f"wrote {drive} and {truth}: {len(sim.frame)} samples, {sim.truth['distance_km']:.2f} km "
+    print(f"wrote {drive} and {truth}: {args.scenario}, {len(sim.frame)} samples, {sim.truth['distance_km']:.2f} km "
+          f"in {time.perf_counter() - t0:.1f} s (seed {args.seed})")
+    return 0
+
+
+def _simulate_fleet(args: argparse.Namespace, out: Path, t0: float) -> int:
+    from tqdm import tqdm
+
+    from phvehicle.datasets.simulator import write_fleet
+    from phvehicle.report.run import RunError
+
+    k, n = args.vehicles or 1, args.trips or 1
+    if k < 1 or n < 1:
+        raise ValueError(f"--vehicles and --trips must be >= 1, got {k} and {n}")
+    if (out / "fleet.json").exists() and not args.force:
+        raise RunError(f"{out / 'fleet.json'}: already exists; use --force to overwrite")
+
+    def bar(items):
+        return tqdm(items, total=k * n, desc=f"simulate {args.scenario} fleet", unit="trip", disable=None)
+
+    path = write_fleet(out, args.seed, args.minutes, args.scenario, k, n, progress=bar)
+    print(f"wrote {path}: {args.scenario}, {k} vehicle(s) x {n} trip(s) of {args.minutes:g} min "
           f"in {time.perf_counter() - t0:.1f} s (seed {args.seed})")
     return 0
 

@@ -61,11 +61,16 @@ def truth_comparison(vm: VehicleModel, prep: Prepared, ends: np.ndarray, outputs
     """Against the simulator's ground truth: coast-down A and C, and each channel force in N."""
     frame, truth = prep.drive.frame, prep.drive.truth or {}
     true_forces = {k.name: k.truth for k in kinds() if k.truth}
-    if not any(c in frame.columns for c in true_forces.values()):
+    if not truth and not any(c in frame.columns for c in true_forces.values()):
         return None
     M = vm.spec.mass
     F = forces(outputs, M)
     out: dict[str, Any] = {"noise_std": truth.get("accel_noise_std_mps2")}
+    floor = truth.get("floor") or {}
+    if floor.get("floor_mps2"):  # what no model of the logged signals can predict (docs/simulator.md)
+        out["floor_mps2"] = floor["floor_mps2"]
+        out["floor_noise_mps2"] = floor.get("noise_rms_mps2")
+        out["floor_unobservable_mps2"] = floor.get("unobservable_rms_mps2")
     A_true, C_true = truth.get("road_load_A_N"), truth.get("road_load_C_N_per_mps2")
     A, C = road_load_coefficients(values, vm.scales, M)
     if A_true and A is not None:
@@ -79,6 +84,26 @@ def truth_comparison(vm: VehicleModel, prep: Prepared, ends: np.ndarray, outputs
         out["acc_rmse_vs_true_acc"] = rmse(outputs["a_hat"], frame["true_acc"].to_numpy()[ends])
         out["acc_fir_rmse_vs_true_acc"] = rmse(outputs["a_fir"], frame["true_acc"].to_numpy()[ends])
     return out
+
+
+def noise_estimate(prep: Prepared, ends: np.ndarray) -> dict[str, Any]:
+    """The spectral sensor-noise estimate over the validation segment (an estimate, also on real logs)."""
+    from phvehicle.datasets.noise import spectral_noise
+
+    acc, v = prep.drive.column("acc"), prep.drive.column("vel")
+    segment = np.zeros(acc.size, dtype=bool)
+    if len(ends):
+        segment[int(np.min(ends)):int(np.max(ends)) + 1] = True
+    return spectral_noise(acc, prep.drive.dt, segment & (v > 0.5))
+
+
+def rmse_ratios(rmse_val: Mapping[str, float], truth: Mapping[str, Any] | None,
+                noise: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """Each model's validation RMSE over the truth floor, the true noise and the estimated noise."""
+    truth = truth or {}
+    refs = {"floor": truth.get("floor_mps2"), "noise_truth": truth.get("noise_std"),
+            "noise_estimate": noise.get("noise_std_mps2")}
+    return {ref: {k: float(r / x) for k, r in rmse_val.items()} for ref, x in refs.items() if x}
 
 
 def road_load_coefficients(values: Mapping[str, np.ndarray], scales: Mapping[str, float], mass: float) -> tuple[float | None, float | None]:

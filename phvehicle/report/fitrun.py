@@ -189,6 +189,8 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     metrics["bias"]["b_star"] = metrics["bias"].pop("bias_b_star")
     if truth is not None:
         metrics["truth"] = truth
+    metrics["noise_estimate"] = ev.noise_estimate(prep, ends.val)
+    metrics["rmse_ratios"] = ev.rmse_ratios(rmse_val, truth, metrics["noise_estimate"])
     _write_state(result, paths, metrics)
     timings["total"] = time.perf_counter() - t_start if t_start is not None else sum(timings.values())
     metrics["timings_s"] = timings

@@ -43,6 +43,10 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
     d, r, rt = m["data"], m["rmse_val"], m["rmse_train"]
     truth = m.get("truth") or {}
     noise = truth.get("noise_std")
+    ratios = m.get("rmse_ratios") or {}
+    floor_ratio = ratios.get("floor", {})
+    noise_ratio = ratios.get("noise_truth") or ratios.get("noise_estimate") or {}
+    ref_note = "" if ratios.get("noise_truth") else " (estimate)"
     lines = [
         "# phvehicle identification report",
         "",
@@ -53,15 +57,22 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         "",
         "## Validation accuracy",
         "",
-        "| model | validation RMSE [m/s^2] | training RMSE [m/s^2] | source |",
-        "|---|---|---|---|",
-        f"| Proposed (backbone + bounded residual) | {_f(r.get('proposed'))} | {_f(rt.get('proposed'))} | measured here |",
-        f"| Structured FIR baseline (stage 1 only) | {_f(r.get('structured_fir'))} | {_f(rt.get('structured_fir'))} | measured here |",
+        f"| model | validation RMSE [m/s^2] | training RMSE [m/s^2] | RMSE / floor | RMSE / noise{ref_note} | source |",
+        "|---|---|---|---|---|---|",
     ]
+    rows = [("Proposed (backbone + bounded residual)", "proposed"), ("Structured FIR baseline (stage 1 only)", "structured_fir")]
     if "blackbox" in r:
-        lines.append(f"| Unstructured black box (same windows) | {_f(r.get('blackbox'))} | {_f(rt.get('blackbox'))} | measured here |")
+        rows.append(("Unstructured black box (same windows)", "blackbox"))
+    for label, key in rows:
+        lines.append(f"| {label} | {_f(r.get(key))} | {_f(rt.get(key))} | {_f(floor_ratio.get(key), '.3f')} | "
+                     f"{_f(noise_ratio.get(key), '.3f')} | measured here |")
+    if truth.get("floor_mps2"):
+        lines.append(f"| Truth floor (noise + unobservable forces, simulator truth) | {_f(truth['floor_mps2'])} | | 1 | | truth |")
     if noise:
-        lines.append(f"| Accelerometer noise std (simulator truth) | {_f(noise)} | | measured here (truth) |")
+        lines.append(f"| Accelerometer noise std (simulator truth) | {_f(noise)} | | | 1 | truth |")
+    est = (m.get("noise_estimate") or {}).get("noise_std_mps2")
+    if est:
+        lines.append(f"| Accelerometer noise std, spectral **estimate** | {_f(est)} | | | | estimated here (spectrum plateau) |")
     for name, value in PUBLISHED:
         lines.append(f"| {name} | {value:.3f} | | published, Lancia Delta data (different data) |")
     for name, value in PAPER:

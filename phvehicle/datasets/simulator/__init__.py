@@ -1,21 +1,17 @@
-"""The built-in synthetic benchmark: a forward simulation of a compact car close to the Lancia Delta
-of the on-road benchmark, with ground truth.
+"""The built-in synthetic benchmark: forward simulations of road vehicles with ground truth.
 
-A human-like driver follows an extra-urban route (hills, speed limits, curves, yields and full stops)
-with a 6-speed manual car. The car is integrated at 100 Hz (semi-implicit Euler); every signal is then
-low-pass filtered with one non-negative Gaussian kernel and decimated to 20 Hz, and the sensor models
-(accelerometer bias and noise, speed noise, GPS-like altitude, CAN quantisation) are applied at 20 Hz.
+Scenarios (docs/simulator.md): `sedan` (the default: a compact 6-speed diesel car close to the paper's
+Lancia Delta benchmark, 20 Hz), `ev` (a single-speed electric car whose logger writes like the BMW i3
+logs, 10 Hz) and `track` (a race car logged like the AV-21, 25 Hz). A driver follows a generated route;
+the car is integrated at 100 Hz (semi-implicit Euler, `dynamics.integrate`); every logged channel then
+passes its own sensor and logger model (`sensors`), and the `true_*` columns are filtered so that the
+momentum balance (the paper's eq. 17, with the unobservable road forces F_dist kept apart) closes per
+sample:
 
-The car is deliberately not linear in its CAN-like signals: turbo lag, the ECU's drivability rate
-limits, a direction-dependent driveline efficiency, a small gearbox drag and brake-pad friction fade make
-`true_F_drive` / `true_F_brake` modest nonlinear functions of `trq` / `brk`, speed and gear.
+    M_eff(G_k) a_k = F_drive,k - F_road,k - F_brake,k + F_grade,k - F_dist,k,   F_grade = -M g sin(theta).
 
-The truth closes the momentum balance of the paper's eq. (17) per 20 Hz sample,
-
-    M_eff(G_k) a_k = F_drive,k - F_road,k - F_brake,k + F_grade,k,   F_grade = -M g sin(theta),
-
-where M_eff(G) = M + J_w / r^2 + J_e i_G^2 / r^2 is the effective mass of the engaged gear. The physics
-and every parameter are documented in docs/simulator.md.
+Every effect is sized from physics or a published range (sources in docs/simulator.md); sizes are never
+chosen by how a model fares. `off` switches named effects off one at a time, for the benchmarks only.
 """
 
 from __future__ import annotations
@@ -23,67 +19,137 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import pandas as pd
 
 from phvehicle.atomic import write_text_atomic
-from phvehicle.datasets.simulator.dynamics import _shift_durations, integrate
+from phvehicle.datasets.simulator.dynamics import accessory_power, integrate, shift_durations
+from phvehicle.datasets.simulator.files import write_simulation
 from phvehicle.datasets.simulator.parameters import (
-    BENCHMARK_KM, BENCHMARK_MIN, INTERNAL_RATE_HZ, Car, Driver, Sensors, make_car, make_sensors,
+    BENCHMARK_KM, BENCHMARK_MIN, EFFECTS, INTERNAL_RATE_HZ, Car, Driver, Environment, Sensors,
 )
-from phvehicle.datasets.simulator.route import Route, calibrate_speed_factor, make_route, speed_plan
-from phvehicle.datasets.simulator.sensors import COLUMNS, CSV_DECIMALS, build_frame
-from phvehicle.datasets.simulator.truth import effect_stats, make_truth
+from phvehicle.datasets.simulator.route import Route, calibrate_speed_factor, headwind, make_route, speed_plan
+from phvehicle.datasets.simulator.scenarios import SCENARIOS, Vehicle, draw_trip, draw_vehicle
+from phvehicle.datasets.simulator.sensors import COLUMNS, CSV_DECIMALS, log_frame
+from phvehicle.datasets.simulator.truth import effect_sizes, jsonable, make_truth
+
+__all__ = [
+    "BENCHMARK_KM", "BENCHMARK_MIN", "COLUMNS", "CSV_DECIMALS", "EFFECTS", "SCENARIOS", "Car", "Driver",
+    "Environment", "Route", "Sensors", "Simulation", "Vehicle", "simulate", "simulate_fleet", "write_fleet",
+    "write_simulation",
+]
+
+# logged channels per scenario (canonical names; files.py maps them onto the logger's headers)
+CHANNELS: dict[str, tuple[str, ...]] = {
+    "sedan": ("trq", "brk", "gear", "alt"),
+    "ev": ("trq", "throttle", "alt"),
+    "track": ("throttle", "brk", "rpm"),
+}
 
 
 @dataclass(frozen=True)
 class Simulation:
-    """A simulated drive: the 20 Hz `frame` (measured + `true_*` columns) and the JSON-able `truth`."""
+    """A simulated drive: the `frame` (logged + `true_*` columns at the file's rate), the JSON-able `truth`,
+    and hidden per-sample signals (`hidden`: acc_clean, acc_noise, unobservable_mps2) for benchmarks."""
 
-    frame: pd.DataFrame  # 20 Hz samples
-    truth: dict  # JSON-serialisable
+    frame: pd.DataFrame
+    truth: dict
+    hidden: dict | None = None
 
 
-
-def simulate(seed: int = 7, minutes: float = 50.0) -> Simulation:
-    """Simulate the benchmark-like drive (seed 7, 50 minutes is the package's default dataset)."""
+def _simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, off: frozenset[str],
+                   meta: dict[str, Any]) -> Simulation:
     if not minutes > 0.0:
         raise ValueError("minutes must be positive")
-    rng = np.random.default_rng(seed)
-    car, driver, sens = make_car(rng), Driver(), make_sensors(rng)
+    car, env = draw_trip(vehicle, rng, off)
+    driver, sens, style = vehicle.driver, vehicle.sensors, vehicle.style
     seconds = minutes * 60.0
-    target_m = BENCHMARK_KM * 1000.0 * minutes / BENCHMARK_MIN
-    route = make_route(rng, 1.5 * target_m + 3000.0, driver)
+    target_m = style.km_per_minute * 1000.0 * minutes
+    route = make_route(rng, 1.5 * target_m + 3000.0, driver, style)
     route.speed_factor = calibrate_speed_factor(route, driver, seconds, target_m)
     plan = speed_plan(route, driver, route.speed_factor)
+    wind = headwind(rng, route, env)
     n_steps = int(round(seconds * INTERNAL_RATE_HZ))
-    hist = integrate(car, driver, route, plan, n_steps, _shift_durations(rng, 4096))
-    frame, corr = build_frame(rng, car, route, hist, sens)
-    truth = make_truth(seed, minutes, car, driver, route, sens, frame, corr, effect_stats(car, hist))
-    return Simulation(frame=frame, truth=truth)
+    p_acc = accessory_power(car, rng, n_steps)
+    hist = integrate(car, driver, route, plan, n_steps, shift_durations(car, rng, 4096), wind, p_acc, env.ambient_C)
+    hist["p_acc"] = np.asarray(p_acc)
+    logged = log_frame(rng, car, route, hist, sens, CHANNELS[vehicle.scenario])
+    frame = logged.frame
+    meta = {**meta, "scenario": vehicle.scenario, "minutes": float(minutes), "effects_off": sorted(off),
+            "logged_channels": ["time", "vel", *CHANNELS[vehicle.scenario], "acc"]}
+    if vehicle.scenario == "track":  # the race logger writes absolute Unix time
+        meta["time_origin_epoch_s"] = float(np.round(rng.uniform(1.6e9, 1.8e9), 2))
+    truth = make_truth(meta, car, driver, env, route, sens, frame, logged, effect_sizes(car, sens, hist, logged))
+    hidden = {"acc_clean": logged.acc_clean, "acc_noise": logged.acc_noise,
+              "unobservable_mps2": logged.unobservable_mps2, "unlogged_brake_mps2": logged.unlogged_brake_mps2}
+    return Simulation(frame=frame, truth=truth, hidden=hidden)
 
 
-def _csv_text(frame: pd.DataFrame) -> str:
-    """The frame as CSV text with a fixed number of decimals per column."""
-    cols = []
-    for name in frame.columns:
-        x = frame[name].to_numpy()
-        if name == "gear" or np.issubdtype(x.dtype, np.integer):
-            cols.append(x.astype(np.int64).astype(str))
-        else:
-            d = CSV_DECIMALS.get(name, 6)
-            x = np.round(x.astype(np.float64), d) + 0.0  # + 0.0 turns -0.0 into 0.0
-            cols.append(np.char.mod(f"%.{d}f", x))
-    body = [",".join(row) for row in zip(*cols)]
-    return ",".join(frame.columns) + "\n" + "\n".join(body) + ("\n" if body else "")
+def simulate(seed: int = 7, minutes: float = 50.0, scenario: str = "sedan",
+             off: Iterable[str] = ()) -> Simulation:
+    """Simulate one drive of one vehicle (sedan, seed 7, 50 minutes is the package's default dataset)."""
+    off = frozenset(off)
+    rng = np.random.default_rng(seed)
+    vehicle = draw_vehicle(scenario, rng, off)
+    return _simulate_trip(vehicle, rng, minutes, off, {"seed": int(seed)})
 
 
-def write_simulation(sim: Simulation, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write out_dir/drive.csv and out_dir/truth.json atomically (write temp file in out_dir, then os.replace). Returns the two paths."""
+def simulate_fleet(seed: int, minutes: float, scenario: str, vehicles: int, trips: int,
+                   off: Iterable[str] = ()) -> Iterable[tuple[int, int, Simulation]]:
+    """K vehicles of a scenario (each drawn from the production tolerances) and N trips each (payload,
+    weather, accessory use and route drawn per trip). Vehicle k uses the seed sequence [seed, k], its
+    trip j [seed, k, j + 1], so any one trip can be reproduced alone. Yields (k, j, simulation)."""
+    if vehicles < 1 or trips < 1:
+        raise ValueError("vehicles and trips must be >= 1")
+    off = frozenset(off)
+    for k in range(vehicles):
+        vehicle = draw_vehicle(scenario, np.random.default_rng([seed, k]), off)
+        for j in range(trips):
+            meta = {"seed": int(seed), "vehicle": k, "trip": j, "seed_sequence": [int(seed), k, j + 1]}
+            yield k, j, _simulate_trip(vehicle, np.random.default_rng([seed, k, j + 1]), minutes, off, meta)
+
+
+def trip_folder(k: int, j: int) -> str:
+    """Relative folder of vehicle k's trip j in a fleet layout."""
+    return f"vehicle-{k:02d}/trip-{j:03d}"
+
+
+def write_fleet(out_dir: str | Path, seed: int, minutes: float, scenario: str, vehicles: int, trips: int,
+                progress: Callable[[Iterable], Iterable] | None = None) -> Path:
+    """Write the fleet layout: one folder per trip (drive.csv + truth.json, + truth.csv for ev/track) and
+    fleet.json listing every vehicle's and every trip's true parameters. Returns fleet.json's path."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path, json_path = out / "drive.csv", out / "truth.json"
-    write_text_atomic(csv_path, _csv_text(sim.frame))
-    write_text_atomic(json_path, json.dumps(sim.truth, indent=2, sort_keys=True) + "\n")
-    return csv_path, json_path
+    runs = simulate_fleet(seed, minutes, scenario, vehicles, trips)
+    if progress is not None:
+        runs = progress(runs)
+    table: dict[int, dict[str, Any]] = {}
+    for k, j, sim in runs:
+        t = sim.truth
+        folder = out / trip_folder(k, j)
+        write_simulation(sim, folder)
+        veh = table.setdefault(k, {"vehicle": k, "seed_sequence": [seed, k], "car": _vehicle_part(t["car"]),
+                                   "sensors": t["sensors"], "trips": []})
+        veh["trips"].append({
+            "trip": j, "file": f"{trip_folder(k, j)}/drive.csv", "truth": f"{trip_folder(k, j)}/truth.json",
+            "seed_sequence": t["seed_sequence"], "mass_kg": t["mass_kg"], "payload_kg": t["payload_kg"],
+            "road_load_A_N": t["road_load_A_N"], "road_load_C_N_per_mps2": t["road_load_C_N_per_mps2"],
+            "air_density_kgpm3": t["car"]["air_density_kgpm3"], "environment": t["environment"],
+            "distance_km": t["distance_km"], "floor_mps2": t["floor"].get("floor_mps2"),
+        })
+    fleet = {"scenario": scenario, "seed": int(seed), "minutes": float(minutes), "vehicles": [table[k] for k in sorted(table)],
+             "nominal_mass_kg": table[0]["car"]["nominal_mass_kg"] if table else None,
+             "layout": "vehicle-KK/trip-NNN/drive.csv with truth.json beside it"}
+    path = out / "fleet.json"
+    write_text_atomic(path, json.dumps(jsonable(fleet), indent=2, sort_keys=True) + "\n")
+    return path
+
+
+_TRIP_KEYS = ("mass_kg", "payload_kg", "air_density_kgpm3", "road_load_A_N", "road_load_C_N_per_mps2",
+              "tyre_warmup_excess", "tyre_warmup_time_s", "ac_W", "ac_period_s", "ac_duty")
+
+
+def _vehicle_part(car: dict[str, Any]) -> dict[str, Any]:
+    """The car parameters fixed per vehicle (the trip's payload, air and accessory use removed)."""
+    return {k: v for k, v in car.items() if k not in _TRIP_KEYS}

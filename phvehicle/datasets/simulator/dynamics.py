@@ -11,38 +11,54 @@ from phvehicle.datasets.simulator.parameters import (
 )
 from phvehicle.datasets.simulator.route import Route
 
+RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+
 
 def _torque_table(car: Car, step: float = 10.0) -> list[float]:
-    """Max engine torque on a 10 rpm grid up to 6000 rpm (index = int(rpm / 10))."""
-    rpm = np.arange(0.0, 6000.0 + step, step)
+    """Max engine (motor) torque on a 10 rpm grid up to max_rpm (index = int(rpm / 10))."""
+    rpm = np.arange(0.0, car.max_rpm + step, step)
     return np.interp(rpm, car.torque_curve_rpm, car.torque_curve_Nm).tolist()
 
 
-def _shift_durations(rng: np.random.Generator, n: int) -> list[tuple[float, float, float]]:
-    """Pre-drawn (lift, neutral, engage) durations of each shift [s]: total 0.34-0.60 s."""
-    d = np.column_stack([rng.uniform(0.10, 0.15, n), rng.uniform(0.12, 0.25, n), rng.uniform(0.12, 0.20, n)])
+def shift_durations(car: Car, rng: np.random.Generator, n: int) -> list[tuple[float, float, float]]:
+    """Pre-drawn (lift, neutral, engage) durations of each shift [s]."""
+    d = np.column_stack([rng.uniform(lo, hi, n) for lo, hi in car.shift_phases_s])
     return [tuple(row) for row in d.tolist()]
 
 
+def accessory_power(car: Car, rng: np.random.Generator, n_steps: int) -> list[float]:
+    """Mechanical accessory power per step [W]: the alternator plus the cycling A/C compressor."""
+    t = np.arange(n_steps) / INTERNAL_RATE_HZ
+    phase = float(rng.uniform())
+    ac = car.ac_W * (np.mod(t / car.ac_period_s + phase, 1.0) < car.ac_duty)
+    return (car.alternator_W + ac).tolist()
+
+
 def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps: int,
-              shifts: list[tuple[float, float, float]]) -> dict[str, np.ndarray]:
+              shifts: list[tuple[float, float, float]], wind: np.ndarray, p_acc: list[float],
+              ambient_C: float) -> dict[str, np.ndarray]:
     """Run driver + car at 100 Hz; returns the per-step histories (forces close M_eff a exactly).
 
     One lean Python loop over the steps (scalars and lists only, no numpy inside): perception with
-    reaction delay, force demand, neuromuscular lag, pedal mapping, shift state machine, actuators
-    (drivability rate limiter, fuel-path lag, rpm-dependent turbo boost, brake hydraulics), forces
-    (direction-dependent driveline efficiency, gearbox drag, speed-dependent pad friction) and
-    semi-implicit Euler with a no-reversing stop rule.
+    reaction delay, force demand, neuromuscular lag, pedal mapping (regeneration first on the EV), shift
+    state machine with clutch synchronisation, actuators (drivability rate limiter, torque lag, rpm-dependent
+    turbo boost, brake hydraulics), forces (accessory load, direction-dependent driveline efficiency,
+    gearbox drag, driveline shuffle, pad friction with speed, pressure and temperature, wind, cornering
+    drag, tyre warm-up) and semi-implicit Euler with a no-reversing stop rule:
+
+        M_eff(G) a = F_drive - F_road - F_brake + F_grade - F_dist,   F_dist = wind + cornering + warm-up.
     """
     dt = 1.0 / INTERNAL_RATE_HZ
+    ev = car.powertrain == "ev"
     m, r, eta = car.mass_kg, car.tyre_radius_m, car.driveline_efficiency
+    n_g = len(car.gear_ratios)
     ratio = [0.0, *car.gear_ratios]
     m_eff = car.effective_mass()
-    rpm_per_mps = [i * 60.0 / (2.0 * math.pi * r) for i in ratio]
+    rpm_per_mps = [i * RPM_PER_RAD_S / r for i in ratio]
     # Wheel force per engine torque [N/(N m)] with the engine driving (also the driver's pedal map),
     # and under engine braking, when the power flows backwards and the wheels also supply the losses.
     gain = [eta * i / r for i in ratio]
-    gain_rev = [i / (eta * r) for i in ratio]
+    gain_rev = [i / (eta * r) if car.efficiency_asymmetric else eta * i / r for i in ratio]
     lever = [i / r for i in ratio]
     sp0, sp1, sp2 = car.gearbox_drag_Nm
     t_na = car.na_torque_Nm
@@ -50,15 +66,32 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
     tb_lo, tb_hi = car.boost_lag_range_s
     al_rel = dt / car.boost_release_s
     d_up, d_dn = car.torque_rate_limits_Nm_per_s[0] * dt, car.torque_rate_limits_Nm_per_s[1] * dt
-    mu_k = car.brake_mu_speed_coeff
+    mu_k, mu_e, p_ref = car.brake_mu_speed_coeff, car.brake_mu_pressure_exp, car.brake_mu_ref_bar
     mu_ref = 1.0 + mu_k * car.brake_mu_ref_speed_mps
+    fade_k, fade_on = car.brake_fade_per_K, car.brake_fade_onset_C
+    heat_c, cool = car.brake_heat_capacity_J_per_K, dt / car.brake_cooling_s
     tmax = _torque_table(car)
+    rpm_cap = car.max_rpm
     d0, d1 = car.drag_torque_Nm
+    e0, e1, e2, e3 = car.torque_map_error
+    g0, g1 = car.throttle_gamma
     big_a, big_c = car.road_load_A_N, car.road_load_C_N_per_mps2
+    c_air = 0.5 * car.air_density_kgpm3 * car.cda_m2
+    c_alpha = car.cornering_stiffness_N_per_rad
+    f_warm = m * G * car.rolling_coefficient * car.tyre_warmup_excess
+    warm_decay = math.exp(-dt / car.tyre_warmup_time_s)
+    regen, v_fade = car.regen_torque_Nm, car.regen_fade_speed_mps
+    j_e = car.engine_inertia_kgm2
+    sync_on = car.clutch_sync and not ev
+    shaft = len(car.shuffle_hz) > 0
+    om = [2.0 * math.pi * f for f in (car.shuffle_hz[:1] + car.shuffle_hz)] if shaft else [0.0] * (n_g + 1)
+    w2 = [w * w for w in om]
+    c2 = [2.0 * car.shuffle_damping * w for w in om]
     k_b = car.brake_gain_N_per_bar
     al_e, al_b = dt / car.engine_lag_s, dt / car.brake_lag_s
     al_h = dt / driver.neuromuscular_lag_s
     f_grade = (-m * G * route.grade / np.sqrt(1.0 + route.grade**2)).tolist()
+    kappa, w_head = route.curvature.tolist(), wind.tolist()
     vplan = plan.tolist()
     n_grid = len(vplan) - 1
     stops, waits = route.stops.tolist(), route.waits.tolist()
@@ -67,7 +100,8 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
 
     nd = int(round(driver.reaction_delay_s / dt))
     t_prev, inv_track = driver.preview_s, 1.0 / driver.tracking_time_s
-    a_max0, a_slope, a_dec = driver.max_accel_mps2, driver.accel_speed_slope, driver.max_decel_mps2
+    a_max0, a_slope, a_min = driver.max_accel_mps2, driver.accel_speed_slope, driver.min_accel_mps2
+    a_dec = driver.max_decel_mps2
     m_hat_a, m_hat_c = driver.road_load_belief * big_a, driver.road_load_belief * big_c
     grade_belief, f_db = driver.grade_belief, driver.brake_deadband_N
     v_declutch, rpm_dn, rpm_min_up = driver.declutch_speed_mps, driver.downshift_rpm, driver.min_rpm_after_upshift
@@ -77,22 +111,26 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
     kap_rate = dt / driver.clutch_time_s
 
     # state
-    s = v = te = pw = f_f = 0.0
+    s = v = te = pw = f_f = fs = fsd = 0.0
     boost = 0.0  # boost fraction 0..1 of the (T_max - T_na) range
     t_flt = 0.0  # request after the drivability rate limiter
     te_lin = 0.0  # what a plain first-order lag of the request would deliver (statistics only)
+    t_brake = ambient_C  # disc temperature [C]
     gear, mode, t_mode, stop_i = NEUTRAL, _STAND, 0.0, 0
     wait_now, hold_now = 3.0, hold[0]
     kap, slipping, phi = 0.0, False, 1.0
     sh_on, sh_t, sh_from, sh_to, sh_k, t_last = False, 0.0, 0, 0, 0, -10.0
     t_l = t_n = t_e = 0.0
-    thr = 0.0
+    n_e, t_sync, sync_amp, sync_pending = idle, 0.0, 0.0, False
+    load = 0.0
 
     v_hist = [0.0] * nd
-    o_v, o_a, o_s = [0.0] * n_steps, [0.0] * n_steps, [0.0] * n_steps
-    o_fd, o_fr, o_fb, o_fg = [0.0] * n_steps, [0.0] * n_steps, [0.0] * n_steps, [0.0] * n_steps
-    o_trq, o_brk, o_gear = [0.0] * n_steps, [0.0] * n_steps, [0] * n_steps
-    o_tdev, o_fspin = [0.0] * n_steps, [0.0] * n_steps  # statistics of the nonlinear effects
+    z = [0.0] * n_steps
+    o_v, o_a, o_s = z[:], z[:], z[:]
+    o_fd, o_fr, o_fb, o_fg = z[:], z[:], z[:], z[:]
+    o_trq, o_brk, o_gear, o_thr, o_rpm = z[:], z[:], [0] * n_steps, z[:], z[:]
+    o_fw, o_fc, o_fwarm, o_facc, o_fsync = z[:], z[:], z[:], z[:], z[:]
+    o_tdev, o_fspin, o_fshaft, o_mu, o_tcmd = z[:], z[:], z[:], z[:], z[:]  # statistics of the nonlinear effects
     sqrt = math.sqrt
 
     for i in range(n_steps):
@@ -119,8 +157,8 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
                     sh_k += 1
             a_des = (vr - vp) * inv_track
             a_hi = a_max0 - a_slope * v
-            if a_hi < 0.6:
-                a_hi = 0.6
+            if a_hi < a_min:
+                a_hi = a_min
             if a_des > a_hi:
                 a_des = a_hi
             elif a_des < -a_dec:
@@ -151,14 +189,25 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
             sh_t += dt
             if sh_t < t_l:
                 phi, gear = 1.0 - sh_t / t_l, sh_from
+                n_e = v * rpm_per_mps[sh_from] if sh_from != NEUTRAL else idle
+                t_sync, sync_amp, sync_pending = 0.0, 0.0, sh_from != NEUTRAL
             elif sh_to == NEUTRAL or sh_t < t_l + t_n:
                 phi, gear = 0.0, NEUTRAL
+                # the declutched engine runs down on its drag torque (fuel cut) towards idle
+                n_e -= (d0 + d1 * n_e) / j_e * RPM_PER_RAD_S * dt
+                if n_e < idle:
+                    n_e = idle
                 if sh_to == NEUTRAL:
                     sh_on, t_last = False, t
             elif sh_t < t_l + t_n + t_e:
                 phi, gear = (sh_t - t_l - t_n) / t_e, sh_to
+                if sync_pending:  # the clutch brings the engine inertia to the new gear's speed
+                    sync_pending = False
+                    if sync_on:  # impulse J_e (w_e - w_new), delivered as a half sine over the engagement
+                        sync_amp = 0.5 * math.pi * j_e * (n_e - v * rpm_per_mps[sh_to]) / RPM_PER_RAD_S / t_e
+                t_sync = sync_amp * math.sin(math.pi * phi)
             else:
-                phi, gear, sh_on, t_last = 1.0, sh_to, False, t
+                phi, gear, sh_on, t_last, t_sync = 1.0, sh_to, False, t, 0.0
         if slipping and mode == _DRIVE:
             kap += kap_rate
             if kap >= 1.0:
@@ -181,25 +230,32 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
                 rpm = idle
             t_drag = 0.0 if slipping else -(d0 + d1 * rpm)
             k = gain[gear]
-        t_top = tmax[int(rpm * 0.1)] if rpm < 6000.0 else 0.0
+        t_top = tmax[int(rpm * 0.1)] if rpm < rpm_cap else 0.0
         f_coast = k * t_drag
-        if k > 0.0 and f_f >= f_coast:
+        if ev and k > 0.0 and f_f < 0.0:  # regeneration first, the friction brake takes the rest
+            t_lim = regen if v >= v_fade else regen * v / v_fade
+            t_req = f_f / gain_rev[gear]
+            if t_req < -t_lim:
+                t_req = -t_lim
+            p_cmd = (t_req * gain_rev[gear] - f_f) / k_b
+            load = 0.0
+        elif k > 0.0 and f_f >= f_coast:
             t_req = f_f / k
             if t_req > t_top:
                 t_req = t_top
             p_cmd = 0.0
-            thr = t_req / t_top
+            load = (t_req - t_drag) / (t_top - t_drag) if t_top > t_drag else 0.0
         else:
             t_req = t_drag
             p_cmd = (f_coast - f_f - f_db) / k_b
             if p_cmd < 0.0:
                 p_cmd = 0.0
-            thr = 0.0
+            load = 0.0
         t_cmd = phi * t_req if k > 0.0 else 0.0
 
-        # ---- automatic-like shift decisions of the driver (rpm thresholds) ------------------
+        # ---- shift decisions of the driver (rpm thresholds) --------------------------------
         if mode == _DRIVE and not sh_on and not slipping and gear != NEUTRAL and t - t_last > t_gap:
-            if gear < 6 and rpm > rpm_up0 + rpm_up1 * thr and v * rpm_per_mps[gear + 1] > rpm_min_up:
+            if gear < n_g and rpm > rpm_up0 + rpm_up1 * load and v * rpm_per_mps[gear + 1] > rpm_min_up:
                 sh_on, sh_t, sh_from, sh_to = True, 0.0, gear, gear + 1
             elif gear > 1 and rpm < rpm_dn:
                 sh_on, sh_t, sh_from, sh_to = True, 0.0, gear, gear - 1
@@ -209,7 +265,7 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
         elif mode == _DRIVE and gear == NEUTRAL and not sh_on and t - t_last > t_gap and v >= v_declutch:
             # re-engage after an aborted stop approach (rare): pick the gear that gives ~1500 rpm
             sh_on, sh_t, sh_from, t_last = True, 0.0, NEUTRAL, t
-            sh_to = max(1, min(6, int(np.argmin([abs(v * q - 1500.0) for q in rpm_per_mps[1:]])) + 1))
+            sh_to = max(1, min(n_g, int(np.argmin([abs(v * q - 1500.0) for q in rpm_per_mps[1:]])) + 1))
             t_l, t_n, t_e = 1e-3, 0.1, 0.2
 
         # ---- actuators -------------------------------------------------------------------
@@ -231,7 +287,7 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
         else:
             b_tgt = 0.0
         if b_tgt > boost:
-            tau_b = tb_ref * (tb_n0 / rpm) ** tb_exp
+            tau_b = tb_ref * (tb_n0 / rpm) ** tb_exp if rpm > 0.0 else tb_hi
             if tau_b < tb_lo:
                 tau_b = tb_lo
             elif tau_b > tb_hi:
@@ -248,27 +304,55 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
                 t_del = t_avail
         if gear != NEUTRAL:
             n_in = v * rpm_per_mps[gear]  # gearbox input speed, also while the clutch slips
+            n_eng = n_in if n_in > idle else (idle if idle > 0.0 else 1.0)
+            # accessories are not in trq; while the clutch slips the engine carries them at launch speed
+            t_acc = p_acc[i] / (n_eng / RPM_PER_RAD_S) if kap > 0.0 and not slipping else 0.0
             t_spin = sp0 * (n_in / 300.0 if n_in < 300.0 else 1.0) + (sp1 + sp2 * n_in) * n_in
             f_spin = lever[gear] * t_spin
-            fd = kap * t_del * (gain[gear] if t_del >= 0.0 else gain_rev[gear]) - f_spin
+            t_cl = kap * (t_del - t_acc) + t_sync
+            f_acc = kap * t_acc * gain[gear]
+            f_sync = t_sync * gain[gear]
+            fd_st = t_cl * (gain[gear] if t_cl >= 0.0 else gain_rev[gear]) - f_spin
         else:
-            fd = f_spin = 0.0
-        fb = k_b * pw * mu_ref / (1.0 + mu_k * v)
+            fd_st = f_spin = f_acc = f_sync = 0.0
+        if shaft:  # driveline shuffle: the shaft force follows the static force through a light mode
+            fsd += (w2[gear] * (fd_st - fs) - c2[gear] * fsd) * dt
+            fs += fsd * dt
+            fd = fs
+        else:
+            fd = fd_st
+        if pw > 0.0:
+            mu = mu_ref / (1.0 + mu_k * v)
+            if mu_e > 0.0:
+                mu *= ((pw if pw > 1.0 else 1.0) / p_ref) ** -mu_e
+            if t_brake > fade_on:
+                mu *= 1.0 - fade_k * (t_brake - fade_on)
+            fb = k_b * pw * mu
+        else:
+            mu, fb = 1.0, 0.0
         me = m_eff[gear]
         if v > 0.0:
             fr = big_a + big_c * v * v
-            a = (fd - fr - fb + fg) / me
+            va = v + w_head[js]
+            f_w = c_air * (va * abs(va) - v * v)
+            f_y = m * v * v * kappa[js]
+            f_c = f_y * f_y / c_alpha
+            f_wu = f_warm
+            f_dist = f_w + f_c + f_wu
+            a = (fd - fr - fb + fg - f_dist) / me
             v_new = v + a * dt
             if v_new < 0.0:  # friction stops the car within this step: no reversing
                 a = -v / dt
-                f_diss = fd + fg + me * v / dt
-                if f_diss < 0.0:
+                f_diss = fd + fg - f_dist + me * v / dt
+                if f_diss < 0.0:  # a pulling shaft is reacted by the locked wheels, not by the road
+                    fd -= f_diss
                     f_diss = 0.0
                 if fr > f_diss:
                     fr = f_diss
                 fb = f_diss - fr
                 v_new = 0.0
         else:
+            f_w = f_c = f_wu = f_dist = 0.0
             f_push = fd + fg
             if f_push > fb + big_a:
                 fr = big_a
@@ -276,13 +360,27 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
                 v_new = a * dt
             else:  # held by static friction: rolling resistance first, then the brake
                 a, v_new = 0.0, 0.0
-                f_push = f_push if f_push > 0.0 else 0.0
+                if f_push < 0.0:  # a pulling shaft is reacted by the locked wheels, not by the road
+                    fd -= f_push
+                    f_push = 0.0
                 fr = big_a if f_push > big_a else f_push
                 fb = f_push - fr
+        t_brake += fb * v * dt / heat_c - (t_brake - ambient_C) * cool
+        f_warm *= warm_decay
+        if gear == NEUTRAL:
+            rpm_out = n_e if sh_on else idle
+        else:
+            rpm_out = rpm
 
         o_v[i], o_a[i], o_s[i] = v, a, s
         o_fd[i], o_fr[i], o_fb[i], o_fg[i] = fd, fr, fb, fg
-        o_trq[i], o_brk[i], o_gear[i] = t_cmd, p_cmd, gear
+        o_fw[i], o_fc[i], o_fwarm[i] = f_w, f_c, f_wu
+        o_facc[i], o_fsync[i], o_fshaft[i], o_mu[i] = f_acc, f_sync, fd - fd_st, mu
+        x_rpm = 2.0 * rpm / rpm_cap - 1.0
+        y_load = load - 0.5
+        o_trq[i] = t_cmd * (1.0 + e0 + e1 * x_rpm + e2 * y_load + e3 * x_rpm * y_load)  # the ECU's estimate
+        o_brk[i], o_gear[i], o_rpm[i], o_tcmd[i] = p_cmd, gear, rpm_out, t_cmd
+        o_thr[i] = load ** (1.0 / (g0 + g1 * rpm / rpm_cap)) if load > 0.0 else 0.0
         o_tdev[i], o_fspin[i] = (t_del - te_lin) * kap, f_spin
         v_hist.append(v)
         v = v_new
@@ -290,11 +388,13 @@ def integrate(car: Car, driver: Driver, route: Route, plan: np.ndarray, n_steps:
         if s >= n_grid:
             s = float(n_grid) - 1e-6
 
-    return {
-        "v": np.asarray(o_v), "a": np.asarray(o_a), "s": np.asarray(o_s),
-        "F_drive": np.asarray(o_fd), "F_road": np.asarray(o_fr), "F_brake": np.asarray(o_fb),
-        "F_grade": np.asarray(o_fg), "trq": np.asarray(o_trq), "brk": np.asarray(o_brk),
-        "gear": np.asarray(o_gear, dtype=np.int64),
-        "torque_deviation": np.asarray(o_tdev), "F_spin": np.asarray(o_fspin),
+    out = {
+        "v": o_v, "a": o_a, "s": o_s, "F_drive": o_fd, "F_road": o_fr, "F_brake": o_fb, "F_grade": o_fg,
+        "F_wind": o_fw, "F_corner": o_fc, "F_warmup": o_fwarm, "F_accessory": o_facc, "F_sync": o_fsync,
+        "F_shuffle": o_fshaft, "brake_mu": o_mu, "trq": o_trq, "brk": o_brk, "throttle": o_thr, "rpm": o_rpm,
+        "t_cmd": o_tcmd, "torque_deviation": o_tdev, "F_spin": o_fspin,
     }
-
+    hist = {k: np.asarray(x) for k, x in out.items()}
+    hist["gear"] = np.asarray(o_gear, dtype=np.int64)
+    hist["F_dist"] = hist["F_wind"] + hist["F_corner"] + hist["F_warmup"]
+    return hist

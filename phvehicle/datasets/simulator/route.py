@@ -1,4 +1,5 @@
-"""The road: altitude and grade, speed limits, curves, stops, and the driver's speed plan."""
+"""The road: altitude and grade, speed limits, curves and curvature, stops, wind along the road, and the
+driver's speed plan."""
 
 from __future__ import annotations
 
@@ -7,8 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
+from scipy.signal import lfilter
 
-from phvehicle.datasets.simulator.parameters import GRID_M, MAX_DESIRED_MPS, Driver
+from phvehicle.datasets.simulator.parameters import GRID_M, Driver, Environment, RouteStyle
 
 
 @dataclass
@@ -18,20 +20,20 @@ class Route:
     length_m: float
     alt: np.ndarray  # h(s) [m]
     grade: np.ndarray  # dh/ds [-]
+    curvature: np.ndarray  # 1/R [1/m], signed
     v_limit: np.ndarray  # posted limit x per-segment driver factor [m/s] (before calibration)
     v_curve: np.ndarray  # curve / yield speed cap [m/s]
     stops: np.ndarray  # stop positions [m]
     waits: np.ndarray  # standstill time at each stop [s]
     stop_decel: np.ndarray  # deceleration the driver plans for each stop [m/s^2]
     hold_bar: np.ndarray  # brake pressure held while standing [bar]
+    max_desired_mps: float
     speed_factor: float = 1.0  # calibrated free-flow speed / posted limit
 
 
-
-
-def _smooth_noise(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
+def _smooth_noise(rng: np.random.Generator, n: int, sigma: float, mode: str = "reflect") -> np.ndarray:
     """Unit-RMS Gaussian-smoothed white noise on the grid (sigma in grid cells)."""
-    x = gaussian_filter1d(rng.standard_normal(n), sigma, mode="reflect")
+    x = gaussian_filter1d(rng.standard_normal(n), sigma, mode=mode)
     return x / max(float(np.sqrt(np.mean(x**2))), 1e-12)
 
 
@@ -45,28 +47,33 @@ def _flat_window(s: np.ndarray, centres: np.ndarray, half_width: float) -> np.nd
     return w
 
 
-def _altitude(rng: np.random.Generator, s: np.ndarray, flat_at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Smooth hilly altitude h(s) and grade dh/ds; |grade| peaks near 7 %, flat at intersections."""
+def _altitude(rng: np.random.Generator, s: np.ndarray, flat_at: np.ndarray, max_grade: tuple[float, float],
+              mode: str = "reflect") -> tuple[np.ndarray, np.ndarray]:
+    """Smooth hilly altitude h(s) and grade dh/ds; |grade| peaks at the style's maximum, flat at stops."""
     n = s.size
     # Altitude components of 350 m, 1.2 km and 3 km correlation length, weighted so that each adds a
     # comparable share of grade (the grade of a component scales with amplitude / length).
-    shape = sum(w * _smooth_noise(rng, n, sig) for w, sig in ((1.0, 350.0), (2.5, 1200.0), (5.0, 3000.0)))
+    shape = sum(w * _smooth_noise(rng, n, min(sig, n / 6.0), mode)
+                for w, sig in ((1.0, 350.0), (2.5, 1200.0), (5.0, 3000.0)))
     grade = np.gradient(shape, GRID_M)
-    grade *= float(rng.uniform(0.066, 0.072)) / float(np.max(np.abs(grade)))
+    grade *= float(rng.uniform(*max_grade)) / float(np.max(np.abs(grade)))
     grade *= _flat_window(s, flat_at, 150.0)
+    if mode == "wrap":  # a closed circuit: no net climb per lap
+        grade -= np.mean(grade)
     alt = float(rng.uniform(150.0, 450.0)) + np.concatenate(([0.0], np.cumsum(0.5 * (grade[1:] + grade[:-1]))))
     return alt, grade
 
 
-def _speed_limits(rng: np.random.Generator, s: np.ndarray) -> np.ndarray:
-    """Posted limits (50/70/90/110 km/h segments) times a per-segment driver factor, in m/s."""
+def _speed_limits(rng: np.random.Generator, s: np.ndarray, style: RouteStyle) -> np.ndarray:
+    """Posted limits (the style's classes) times a per-segment driver factor, in m/s."""
     out = np.empty_like(s)
     pos = 0.0
+    lowest = min(style.speed_classes_kmh)
     while pos < s[-1] + 1.0:
-        length = float(rng.uniform(600.0, 3500.0))
-        kmh = float(rng.choice([50.0, 70.0, 90.0, 110.0], p=[0.08, 0.25, 0.55, 0.12]))
-        if kmh == 50.0:
-            length = float(rng.uniform(400.0, 1200.0))  # a village crossing
+        length = float(rng.uniform(*style.segment_m))
+        kmh = float(rng.choice(style.speed_classes_kmh, p=style.speed_probs))
+        if kmh == lowest and len(style.speed_classes_kmh) > 1:
+            length = float(rng.uniform(*style.village_m))  # a village crossing
         lo, hi = np.searchsorted(s, [pos, pos + length])
         out[lo:hi] = kmh / 3.6 * float(rng.uniform(0.96, 1.04))
         pos += length
@@ -74,39 +81,77 @@ def _speed_limits(rng: np.random.Generator, s: np.ndarray) -> np.ndarray:
     return out * jitter
 
 
-def _curve_caps(rng: np.random.Generator, s: np.ndarray, a_lat: float) -> np.ndarray:
-    """Speed caps from curves (v = sqrt(a_lat R)) and give-way intersections (25-40 km/h)."""
+def _curves(rng: np.random.Generator, s: np.ndarray, a_lat: float, style: RouteStyle) -> tuple[np.ndarray, np.ndarray]:
+    """Speed caps from curves (v = sqrt(a_lat R)) and give-way intersections, and the signed curvature."""
     cap = np.full_like(s, np.inf)
-    pos = float(rng.uniform(300.0, 900.0))
+    kappa = np.zeros_like(s)
+    pos = float(rng.uniform(300.0, 900.0)) if style.kind == "road" else 0.0
     while pos < s[-1]:
-        radius = float(np.exp(rng.uniform(np.log(60.0), np.log(800.0))))
-        length = float(rng.uniform(40.0, 180.0))
+        radius = float(np.exp(rng.uniform(*np.log(style.curve_radius_m))))
+        length = float(rng.uniform(*style.curve_length_m))
         v_c = math.sqrt(a_lat * float(rng.uniform(0.85, 1.15)) * radius)
         lo, hi = np.searchsorted(s, [pos, pos + length])
         cap[lo:hi] = np.minimum(cap[lo:hi], v_c)
-        pos += length + 150.0 + float(rng.exponential(800.0))
-    pos = float(rng.uniform(1500.0, 5000.0))
+        kappa[lo:hi] = (1.0 if rng.uniform() < 0.5 else -1.0) / radius
+        pos += length + 150.0 * (style.kind == "road") + 40.0 + float(rng.exponential(style.curve_gap_mean_m))
+    pos = float(rng.uniform(*style.yield_gap_m)) * 0.6
     while pos < s[-1]:
         lo, hi = np.searchsorted(s, [pos, pos + 20.0])
         cap[lo:hi] = np.minimum(cap[lo:hi], float(rng.uniform(25.0, 40.0)) / 3.6)
-        pos += float(rng.uniform(2500.0, 6000.0))
-    return cap
+        pos += float(rng.uniform(*style.yield_gap_m))
+    # transitions (clothoid-like) of about 15 m instead of curvature steps
+    return cap, gaussian_filter1d(kappa, 15.0 / GRID_M, mode="nearest")
 
 
-def make_route(rng: np.random.Generator, length_m: float, driver: Driver) -> Route:
-    """An extra-urban route: hills, speed-limit segments, curves, give-ways and full stops."""
+def make_route(rng: np.random.Generator, length_m: float, driver: Driver, style: RouteStyle) -> Route:
+    """An open road (hills, speed-limit segments, curves, give-ways, full stops) or laps of a circuit."""
+    if style.kind == "track":
+        return _make_track(rng, length_m, driver, style)
     s = np.arange(0.0, length_m + GRID_M, GRID_M)
-    gaps = rng.uniform(2500.0, 6000.0, size=int(length_m / 2500.0) + 2)
-    gaps[0] = rng.uniform(1200.0, 3000.0)
+    gaps = rng.uniform(*style.stop_gap_m, size=int(length_m / style.stop_gap_m[0]) + 2)
+    gaps[0] = rng.uniform(*style.first_stop_m)
     stops = np.cumsum(gaps)
     stops = stops[stops < length_m - 500.0]
-    alt, grade = _altitude(rng, s, np.concatenate(([0.0], stops)))
+    alt, grade = _altitude(rng, s, np.concatenate(([0.0], stops)), style.max_grade)
+    cap, kappa = _curves(rng, s, driver.lateral_accel_mps2, style)
     return Route(
-        length_m=float(s[-1]), alt=alt, grade=grade, v_limit=_speed_limits(rng, s),
-        v_curve=_curve_caps(rng, s, driver.lateral_accel_mps2), stops=stops,
-        waits=rng.uniform(2.0, 12.0, size=stops.size), stop_decel=rng.uniform(1.1, 1.7, size=stops.size),
-        hold_bar=rng.uniform(6.0, 12.0, size=stops.size + 1),
+        length_m=float(s[-1]), alt=alt, grade=grade, curvature=kappa, v_limit=_speed_limits(rng, s, style),
+        v_curve=cap, stops=stops, waits=rng.uniform(*style.stop_wait_s, size=stops.size),
+        stop_decel=rng.uniform(1.1, 1.7, size=stops.size),
+        hold_bar=rng.uniform(*style.hold_bar, size=stops.size + 1), max_desired_mps=style.max_desired_mps,
     )
+
+
+def _make_track(rng: np.random.Generator, length_m: float, driver: Driver, style: RouteStyle) -> Route:
+    """Laps of one closed circuit; a standing start at the start line after every stint."""
+    lap = np.arange(0.0, style.lap_m, GRID_M)
+    cap_lap, kappa_lap = _curves(rng, lap, driver.lateral_accel_mps2, style)
+    straight = (lap < 80.0) | (lap > lap[-1] - 80.0)  # the start/finish straight
+    cap_lap[straight], kappa_lap[straight] = np.inf, 0.0
+    _, grade_lap = _altitude(rng, lap, np.array([0.0, lap[-1]]), style.max_grade, mode="wrap")
+    n_laps = int(length_m / style.lap_m) + 2
+    cap, kappa, grade = (np.tile(x, n_laps) for x in (cap_lap, kappa_lap, grade_lap))
+    s = np.arange(cap.size) * GRID_M
+    alt = float(rng.uniform(150.0, 450.0)) + np.concatenate(([0.0], np.cumsum(0.5 * (grade[1:] + grade[:-1]))))
+    stint = style.lap_m * style.laps_per_stint
+    stops = np.arange(stint, s[-1] - 500.0, stint) - 2.0
+    limit = np.full_like(s, style.max_desired_mps / float(rng.uniform(0.96, 1.0)))
+    return Route(
+        length_m=float(s[-1]), alt=alt, grade=grade, curvature=kappa, v_limit=limit, v_curve=cap, stops=stops,
+        waits=rng.uniform(*style.stop_wait_s, size=stops.size), stop_decel=np.full(stops.size, 4.0),
+        hold_bar=rng.uniform(*style.hold_bar, size=stops.size + 1), max_desired_mps=style.max_desired_mps,
+    )
+
+
+def headwind(rng: np.random.Generator, route: Route, env: Environment) -> np.ndarray:
+    """Head-wind component along the road [m/s] on the grid: the mean wind at the car's height projected
+    on the road's heading (from the curvature) plus frozen turbulence of the trip's length scale."""
+    heading = float(rng.uniform(0.0, 2.0 * math.pi)) + np.cumsum(route.curvature) * GRID_M
+    mean = env.wind_10m_mps * env.wind_height_factor * -np.cos(env.wind_direction_rad - heading)
+    phi = math.exp(-GRID_M / env.gust_length_m)  # first-order (exponential) correlation in space
+    e = rng.standard_normal(heading.size) * env.gust_std_mps * math.sqrt(1.0 - phi * phi)
+    gust, _ = lfilter([1.0], [1.0, -phi], e, zi=[phi * float(rng.normal(0.0, env.gust_std_mps))])
+    return mean + gust
 
 
 def _shape_profile(v_cap: np.ndarray, a_dec: float, a_acc: float) -> np.ndarray:
@@ -122,19 +167,23 @@ def _shape_profile(v_cap: np.ndarray, a_dec: float, a_acc: float) -> np.ndarray:
     return np.sqrt(np.maximum(np.minimum(back, fwd), 0.0))
 
 
+def _cap(route: Route, factor: float) -> np.ndarray:
+    return np.minimum(np.minimum(route.v_limit * factor, route.max_desired_mps), route.v_curve)
+
+
 def speed_plan(route: Route, driver: Driver, factor: float) -> np.ndarray:
     """The driver's desired speed v_ref(s) without the stops [m/s]."""
-    cap = np.minimum(np.minimum(route.v_limit * factor, MAX_DESIRED_MPS), route.v_curve)
-    return _shape_profile(cap, driver.anticipation_decel_mps2, driver.anticipation_accel_mps2)
+    return _shape_profile(_cap(route, factor), driver.anticipation_decel_mps2, driver.anticipation_accel_mps2)
 
 
 def _predicted_distance(route: Route, driver: Driver, factor: float, seconds: float) -> float:
     """Distance covered in `seconds` if the plan (with stops) were tracked exactly."""
-    cap = np.minimum(np.minimum(route.v_limit * factor, MAX_DESIRED_MPS), route.v_curve)
+    cap = _cap(route, factor)
     idx = np.round(route.stops / GRID_M).astype(np.int64)
     cap[idx] = 0.0
     cap[0] = 0.0
-    v = _shape_profile(cap, float(np.mean(route.stop_decel)), 0.8 * driver.max_accel_mps2)
+    dec = float(np.mean(route.stop_decel)) if route.stops.size else 1.5
+    v = _shape_profile(cap, dec, 0.8 * driver.max_accel_mps2)
     dt = GRID_M / np.maximum(v, 0.3)
     dt[idx] += route.waits + driver.engage_time_s + 1.0
     t = np.cumsum(dt) * 1.02  # tracking lag and gear shifts make the real drive slightly slower
@@ -151,4 +200,3 @@ def calibrate_speed_factor(route: Route, driver: Driver, seconds: float, target_
         else:
             hi = mid
     return 0.5 * (lo + hi)
-

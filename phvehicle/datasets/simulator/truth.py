@@ -1,4 +1,5 @@
-"""The ground truth of one simulation: parameters and summary statistics as JSON."""
+"""The ground truth of one simulation: parameters, effect sizes measured on the simulated signals, and the
+truth floor of the validation segment, as JSON."""
 
 from __future__ import annotations
 
@@ -8,9 +9,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from phvehicle.datasets.schema import SAMPLE_RATE_HZ
-from phvehicle.datasets.simulator.parameters import DECIMATION, G, INTERNAL_RATE_HZ, Car, Driver, Sensors
+from phvehicle.datasets.preprocessing import distance_splits, road_coordinate
+from phvehicle.datasets.simulator.parameters import G, INTERNAL_RATE_HZ, Car, Driver, Environment, Sensors
 from phvehicle.datasets.simulator.route import Route
+from phvehicle.datasets.simulator.sensors import Logged
+
+MOVING_MPS = 0.5  # the floor is measured on moving samples, as the models are evaluated
 
 
 def _count_stops(v: np.ndarray, dt: float, min_s: float = 1.0) -> int:
@@ -25,75 +29,157 @@ def _count_stops(v: np.ndarray, dt: float, min_s: float = 1.0) -> int:
     return count
 
 
-def _jsonable(x: Any) -> Any:
-    """Convert numpy scalars / tuples recursively into plain JSON types."""
+def jsonable(x: Any) -> Any:
+    """Convert numpy scalars / tuples recursively into plain JSON types (inf becomes None)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return [_jsonable(v) for v in x.tolist()]
+        return [jsonable(v) for v in x.tolist()]
     if isinstance(x, (np.integer,)):
         return int(x)
     if isinstance(x, (np.floating, float)):
-        return float(x)
+        return float(x) if np.isfinite(x) else None
     return x
 
 
-def effect_stats(car: Car, hist: dict[str, np.ndarray]) -> dict[str, float]:
-    """Size of the nonlinear driveline and brake effects over the moving 100 Hz steps."""
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else 0.0
+
+
+def _dominant_hz(x: np.ndarray, rate: float, band: tuple[float, float]) -> float:
+    """Frequency of the largest spectral peak of x inside band [Hz] (0 when x is flat)."""
+    if x.size < 16 or not np.any(x):
+        return 0.0
+    spec = np.abs(np.fft.rfft((x - x.mean()) * np.hanning(x.size)))
+    f = np.fft.rfftfreq(x.size, 1.0 / rate)
+    sel = (f >= band[0]) & (f <= band[1])
+    return float(f[sel][np.argmax(spec[sel])]) if sel.any() else 0.0
+
+
+def effect_sizes(car: Car, sens: Sensors, hist: dict[str, np.ndarray], logged: Logged) -> dict[str, float]:
+    """Each effect's size measured on the simulated signals (100 Hz histories and the logged frame)."""
     moving = hist["v"] > 0.0
-    dev, spin = hist["torque_deviation"][moving], hist["F_spin"][moving]
-    k = car.brake_mu_speed_coeff
+    v = hist["v"][moving]
+    f = logged.frame
+    rate = INTERNAL_RATE_HZ
+    out: dict[str, float] = {
+        "payload_kg": car.payload_kg,
+        "wind_force_rms_N": _rms(hist["F_wind"][moving]),
+        "cornering_force_rms_N": _rms(hist["F_corner"][moving]),
+        "cornering_force_max_N": float(np.max(hist["F_corner"], initial=0.0)),
+        "tyre_warmup_force_start_N": float(hist["F_warmup"][moving][0]) if v.size else 0.0,
+        "accessory_force_rms_N": _rms(hist["F_accessory"][moving]),
+        "engine_torque_deviation_rms_Nm": _rms(hist["torque_deviation"][moving]),
+        "engine_torque_deviation_max_Nm": float(np.max(np.abs(hist["torque_deviation"][moving]), initial=0.0)),
+        "gearbox_drag_force_rms_N": _rms(hist["F_spin"][moving]),
+        "gearbox_drag_force_max_N": float(np.max(hist["F_spin"], initial=0.0)),
+        "clutch_sync_force_max_N": float(np.max(np.abs(hist["F_sync"]), initial=0.0)),
+        "clutch_sync_force_rms_N": _rms(hist["F_sync"][hist["F_sync"] != 0.0]),
+        "shuffle_force_rms_N": _rms(hist["F_shuffle"][moving]),
+        "shuffle_frequency_hz": _dominant_hz(hist["F_shuffle"][moving], rate, (1.0, 6.0)),
+        "engine_braking_to_driving_gain_ratio": (1.0 / car.driveline_efficiency**2
+                                                 if car.efficiency_asymmetric else 1.0),
+    }
+    braking = hist["F_brake"] > 50.0
+    mu = hist["brake_mu"][braking & moving]
+    out["brake_mu_factor_min"] = float(mu.min()) if mu.size else 1.0
+    out["brake_mu_factor_max"] = float(mu.max()) if mu.size else 1.0
+    cmd = np.abs(hist["trq"]) > 20.0
+    true_cmd = hist.get("t_cmd")
+    if true_cmd is not None and np.any(cmd):
+        out["torque_map_error_rms"] = _rms(hist["trq"][cmd] / true_cmd[cmd] - 1.0)
+    # sensors, measured on the logged frame against the truth
+    vt, vm = f["true_vel"].to_numpy(), f["vel"].to_numpy()
+    fast = vt > 5.0
+    out["speed_scale_error"] = float(np.median(vm[fast] / vt[fast]) - 1.0) if fast.any() else 0.0
+    a_t = f["true_acc"].to_numpy()
+    grav = G * f["true_grade"].to_numpy() if sens.accel_specific_force else 0.0
+    err = logged.acc_clean - a_t - grav
+    x = np.column_stack([np.ones_like(a_t), a_t])
+    coef = np.linalg.lstsq(x, err, rcond=None)[0]
+    out["accel_offset_mps2"] = float(coef[0])  # g sin(mount pitch)
+    out["accel_pitch_gain"] = float(coef[1])  # g K: the body pitch's share of a
+    out["accel_noise_rms_mps2"] = _rms(logged.acc_noise - logged.acc_noise.mean())
+    if "alt" in f:
+        changes = np.count_nonzero(np.diff(f["alt"].to_numpy()))
+        out["alt_update_hz"] = float(changes / max(f["time"].iloc[-1], 1e-9))
+    return out
 
-    def rms(x: np.ndarray) -> float:
-        return float(np.sqrt(np.mean(x**2))) if x.size else 0.0
 
-    def mu(v: float) -> float:  # pad friction relative to the reference speed
-        return (1.0 + k * car.brake_mu_ref_speed_mps) / (1.0 + k * v)
+def _training_offset(frame: pd.DataFrame, logged: Logged, sens: Sensors) -> float:
+    dt = float(frame["time"].iloc[1] - frame["time"].iloc[0]) if len(frame) > 1 else 1.0
+    train = distance_splits(road_coordinate(frame["vel"].to_numpy(dtype=np.float64), dt)).train
+    drift = float(np.mean(logged.acc_drift[train])) if train.any() else 0.0
+    return sens.accel_bias_mps2 + G * float(np.sin(np.radians(sens.mount_pitch_deg))) + drift
 
+
+def floor(frame: pd.DataFrame, logged: Logged) -> dict[str, Any]:
+    """The truth floor of the validation segment: what no model of the logged signals can predict.
+
+    floor = sqrt(sigma_noise^2 + sigma_unobs^2), with sigma_noise the RMS of the accelerometer's random
+    error (white + coloured noise + bias drift) and sigma_unobs the RMS of the acceleration of forces that
+    no logged channel carries; both de-meaned over the segment (a constant is absorbed by the bias).
+    """
+    dt = float(frame["time"].iloc[1] - frame["time"].iloc[0]) if len(frame) > 1 else 1.0
+    s = road_coordinate(frame["vel"].to_numpy(dtype=np.float64), dt)
+    val = distance_splits(s).val & (frame["true_vel"].to_numpy() > MOVING_MPS)
+    if not val.any():
+        return {}
+
+    def dm_rms(x: np.ndarray) -> float:
+        return _rms(x[val] - x[val].mean())
+
+    noise, unobs = dm_rms(logged.acc_noise), dm_rms(logged.unobservable_mps2)
     return {
-        "engine_torque_deviation_rms_Nm": rms(dev),
-        "engine_torque_deviation_max_Nm": float(np.max(np.abs(dev))) if dev.size else 0.0,
-        "gearbox_drag_force_rms_N": rms(spin),
-        "gearbox_drag_force_max_N": float(np.max(spin)) if spin.size else 0.0,
-        "engine_braking_to_driving_gain_ratio": 1.0 / car.driveline_efficiency**2,
-        "brake_mu_factor_at_0_mps": mu(0.0),
-        "brake_mu_factor_at_30_mps": mu(30.0),
+        "segment": "validation (the protocol's distance split), moving samples",
+        "n_samples": int(val.sum()),
+        "noise_rms_mps2": noise,
+        "unobservable_rms_mps2": unobs,
+        "floor_mps2": float(np.hypot(noise, unobs)),
+        "unlogged_brake_rms_mps2": dm_rms(logged.unlogged_brake_mps2),
+        "definition": "floor = sqrt(noise^2 + unobservable^2): accelerometer noise + bias drift, and the "
+                      "acceleration of wind, cornering drag, tyre warm-up, A/C load (and grade without an "
+                      "altitude channel), each de-meaned over the segment",
     }
 
 
-def make_truth(seed: int, minutes: float, car: Car, driver: Driver, route: Route, sens: Sensors,
-               frame: pd.DataFrame, correction: tuple[float, float],
-               effects: dict[str, float] | None = None) -> dict[str, Any]:
+def make_truth(meta: dict[str, Any], car: Car, driver: Driver, env: Environment, route: Route, sens: Sensors,
+               frame: pd.DataFrame, logged: Logged, effects: dict[str, float]) -> dict[str, Any]:
     """The ground-truth parameters and summary statistics of one simulation."""
-    dt = 1.0 / SAMPLE_RATE_HZ
+    dt = 1.0 / sens.sample_rate_hz
     m_eff = car.effective_mass()
-    gear = frame["gear"].to_numpy()
+    gear = frame["gear"].to_numpy() if "gear" in frame else np.ones(len(frame), dtype=np.int64)
     v = frame["true_vel"].to_numpy()
     dist = float(frame["true_s"].iloc[-1]) if len(frame) else 0.0
     reached = route.stops < dist
     truth: dict[str, Any] = {
-        "seed": int(seed),
-        "minutes": float(minutes),
-        "sample_rate_hz": SAMPLE_RATE_HZ,
+        **meta,
+        "sample_rate_hz": sens.sample_rate_hz,
         "internal_rate_hz": INTERNAL_RATE_HZ,
         "distance_km": dist / 1000.0,
         "mean_speed_mps": float(np.mean(v)) if v.size else 0.0,
         "mass_kg": car.mass_kg,
+        "nominal_mass_kg": car.nominal_mass_kg,
+        "payload_kg": car.payload_kg,
         "effective_mass_per_gear": {str(g): m_eff[g] for g in range(len(m_eff))},
         "road_load_A_N": car.road_load_A_N,
         "road_load_C_N_per_mps2": car.road_load_C_N_per_mps2,
-        "road_load_form": "F_road = A + C v^2 while rolling; static reaction in [0, A] at standstill",
+        "road_load_form": "F_road = A + C v^2 while rolling (warm tyres, still air, straight road); static "
+                          "reaction in [0, A] at standstill; wind, cornering drag and tyre warm-up are F_dist",
         "gear_ratios": {str(g + 1): q for g, q in enumerate(car.gear_ratios)},
         "tyre_radius_m": car.tyre_radius_m,
         "g_mps2": G,
-        "accel_bias_mps2": sens.accel_bias_mps2,
+        # the constant error of acc that eq. (35)'s b* estimates: the sensor's bias, the mounting pitch's
+        # g sin(theta_m) and the mean bias drift, over the protocol's training segment
+        "accel_bias_mps2": _training_offset(frame, logged, sens),
         "accel_noise_std_mps2": sens.accel_noise_std_mps2,
         "speed_noise_std_mps": sens.speed_noise_std_mps,
         "alt_noise_std_m": sens.alt_noise_std_m,
         "car": asdict(car),
         "driver": asdict(driver),
+        "environment": asdict(env),
         "sensors": asdict(sens),
         "route": {
             "length_m": route.length_m,
@@ -105,11 +191,12 @@ def make_truth(seed: int, minutes: float, car: Car, driver: Driver, route: Route
         "n_stops": _count_stops(v, dt),
         "time_in_gear_s": {str(g): float(np.sum(gear == g) * dt) for g in range(len(m_eff))},
         "n_shifts": int(np.sum(np.diff(gear) != 0)),
-        "drive_force_consistency_max_N": correction[0],
-        "drive_force_consistency_rms_N": correction[1],
-        "nonlinear_effects": effects or {},
-        "filter": {"type": "gaussian FIR, zero phase", "sigma_s": sens.filter_sigma_s,
-                   "decimation": DECIMATION},
-        "sign_convention": "M_eff(gear) true_acc = true_F_drive - true_F_road - true_F_brake + true_F_grade",
+        "drive_force_consistency_max_N": logged.correction[0],
+        "drive_force_consistency_rms_N": logged.correction[1],
+        "effects": effects,
+        "floor": floor(frame, logged),
+        "filter": {"type": "gaussian FIR, zero phase (true_* columns only)", "sigma_s": sens.truth_filter_sigma_s},
+        "sign_convention": "M_eff(gear) true_acc = true_F_drive - true_F_road - true_F_brake + true_F_grade "
+                           "- true_F_dist",
     }
-    return _jsonable(truth)
+    return jsonable(truth)
