@@ -985,8 +985,8 @@ def _degenerate_drive() -> tuple[pd.DataFrame, pd.DataFrame]:
 
     real = route._altitude
 
-    def flat(rng, s, flat_at):
-        alt, grade = real(rng, s, flat_at)
+    def flat(rng, s, flat_at, *args, **kwargs):
+        alt, grade = real(rng, s, flat_at, *args, **kwargs)
         return np.full_like(alt, 250.0), np.zeros_like(grade)
 
     route._altitude = flat

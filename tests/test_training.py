@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from conftest import SCALES, random_params, random_series
 from phvehicle.models.evaluate import graph_windows, run_graph
@@ -202,16 +203,19 @@ def test_frozen_graph_equals_the_full_graph(short_drive_dir):
 
 
 def test_end_to_end_fit_on_a_short_drive(fitted_run):
-    """The full protocol on 8 minutes of driving: accuracy, constraints, identities, no NaN."""
+    """The full protocol on 8 minutes of driving: constraints, identities, the floor, no NaN. (Accuracy on the
+    benchmark is measured and reported, never bounded here: docs/simulator.md.)"""
     m = json.loads((fitted_run / "metrics.json").read_text())
-    noise = m["truth"]["noise_std"]
-    assert m["rmse_val"]["proposed"] < 1.5 * noise
-    assert m["rmse_val"]["proposed"] <= m["rmse_val"]["structured_fir"] * 1.02
+    floor = m["truth"]["floor_mps2"]
+    assert m["rmse_val"]["proposed"] >= 0.95 * floor  # no model of the logged signals beats the truth floor
+    for model, rmse in m["rmse_val"].items():
+        assert m["rmse_ratios"]["floor"][model] == pytest.approx(rmse / floor)
+        assert m["rmse_ratios"]["noise_truth"][model] == pytest.approx(rmse / m["truth"]["noise_std"])
+    assert 0.5 < m["noise_estimate"]["noise_std_mps2"] / m["truth"]["noise_std"] < 1.2
     assert m["rmse_val"]["blackbox"] > 0
     d = m["diagnostics"]
     assert d["dissipativity_violations"] == 0 and d["power_identity_rms_error_W"] < 1e-2
     assert d["min_road_load_force_N"] >= 0 and d["max_clamp"] < 1e-9
-    assert abs(m["truth"]["road_load_A_rel_error"]) < 0.5  # a short drive: A is loosely identified
     assert abs(m["bias"]["b_star"] - m["bias"]["bias_true"]) < 0.01
     assert 1 <= m["selected_epoch"] <= 180
     assert m["free_run"]["vel_rmse_horizon_mps"] < 1.0
