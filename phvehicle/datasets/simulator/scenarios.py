@@ -58,10 +58,10 @@ def _shuffle(rng: np.random.Generator, n_gears: int, lo: tuple[float, float], hi
     return tuple(f1 * (fn / f1) ** (g / (n_gears - 1)) for g in range(n_gears))
 
 
-def _map_error(rng: np.random.Generator, scale: float, off: frozenset[str]) -> tuple[float, float, float, float]:
+def _map_error(rng: np.random.Generator, scale: float) -> tuple[float, float, float, float]:
     """ECU torque-estimate error coefficients: a few percent, varying with rpm and load."""
     e = rng.normal(0.0, 1.0, 4) * np.array([1.0, 0.75, 0.75, 0.5]) * scale
-    return (0.0, 0.0, 0.0, 0.0) if switched_off("map_error", off) else tuple(float(x) for x in e)
+    return tuple(float(x) for x in e)
 
 
 def _accel_sensor(rng: np.random.Generator, off: frozenset[str], white: float, coloured: float,
@@ -93,12 +93,11 @@ def _gnss(off: frozenset[str], present: bool) -> dict:
     )
 
 
-def _brake(off: frozenset[str], k_speed: float, onset_C: float, heat_J_per_K: float, cooling_s: float) -> dict:
-    fade = not switched_off("brake_fade", off)
+def _brake(k_speed: float, onset_C: float, heat_J_per_K: float, cooling_s: float) -> dict:
     return dict(
-        brake_mu_speed_coeff=k_speed if fade else 0.0, brake_mu_ref_speed_mps=15.0,
-        brake_mu_pressure_exp=0.03 if fade else 0.0, brake_mu_ref_bar=20.0,
-        brake_fade_per_K=0.0008 if fade else 0.0, brake_fade_onset_C=onset_C,
+        brake_mu_speed_coeff=k_speed, brake_mu_ref_speed_mps=15.0,
+        brake_mu_pressure_exp=0.03, brake_mu_ref_bar=20.0,
+        brake_fade_per_K=0.0008, brake_fade_onset_C=onset_C,
         brake_heat_capacity_J_per_K=heat_J_per_K, brake_cooling_s=cooling_s,
     )
 
@@ -124,18 +123,18 @@ def _sedan(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
                           4500.0, 5000.0),
         torque_curve_Nm=(140.0, 140.0, 170.0, 230.0, 290.0, 300.0, 300.0, 285.0, 255.0, 215.0, 160.0, 80.0),
         drag_torque_Nm=(10.0, 0.008), regen_torque_Nm=0.0, regen_fade_speed_mps=0.0,
-        torque_map_error=_map_error(rng, 0.02, off), throttle_gamma=(1.0, 0.0),
-        gearbox_drag_Nm=(0.0, 0.0, 0.0) if switched_off("gearbox_drag", off) else (0.5, 5e-4, 3.75e-7),
-        torque_rate_limits_Nm_per_s=(1e9, 1e9) if switched_off("rate_limit", off) else (300.0, 500.0),
-        na_torque_Nm=1e9 if switched_off("turbo", off) else 80.0,
+        torque_map_error=_map_error(rng, 0.02), throttle_gamma=(1.0, 0.0),
+        gearbox_drag_Nm=(0.5, 5e-4, 3.75e-7),
+        torque_rate_limits_Nm_per_s=(300.0, 500.0),
+        na_torque_Nm=80.0,
         boost_lag_s=0.7, boost_lag_ref_rpm=1500.0, boost_lag_exponent=2.0, boost_lag_range_s=(0.15, 2.0),
-        boost_release_s=0.3, efficiency_asymmetric=not switched_off("efficiency_asymmetry", off),
+        boost_release_s=0.3, efficiency_asymmetric=True,
         shuffle_hz=_shuffle(rng, 6, (2.0, 2.5), (3.5, 4.0)), shuffle_damping=_u(rng, 0.05, 0.15),
-        clutch_sync=not switched_off("clutch_sync", off),
+        clutch_sync=True,
         shift_phases_s=((0.10, 0.15), (0.12, 0.25), (0.12, 0.20)),
-        alternator_W=_on(off, "accessory", _u(rng, 500.0, 1000.0)),
+        alternator_W=_u(rng, 500.0, 1000.0),
         ac_W=0.0, ac_period_s=40.0, ac_duty=0.5,
-        **_brake(off, 0.003, 150.0, 10e3, 400.0),
+        **_brake(0.003, 150.0, 10e3, 400.0),
     )
     sensors = Sensors(
         sample_rate_hz=20.0, accel_cutoff_hz=8.0, accel_specific_force=False,
@@ -173,16 +172,16 @@ def _ev(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
         brake_gain_N_per_bar=140.0 * _u(rng, 0.92, 1.08), idle_rpm=0.0, launch_rpm=0.0, max_rpm=11400.0,
         torque_curve_rpm=rpm, torque_curve_Nm=torque, drag_torque_Nm=(0.0, 0.0),
         regen_torque_Nm=87.0, regen_fade_speed_mps=15.0 / 3.6,
-        torque_map_error=_map_error(rng, 0.01, off), throttle_gamma=(1.0, 0.0),
-        gearbox_drag_Nm=(0.0, 0.0, 0.0) if switched_off("gearbox_drag", off) else (0.2, 1e-4, 0.0),
-        torque_rate_limits_Nm_per_s=(1e9, 1e9) if switched_off("rate_limit", off) else (600.0, 1000.0),
+        torque_map_error=_map_error(rng, 0.01), throttle_gamma=(1.0, 0.0),
+        gearbox_drag_Nm=(0.2, 1e-4, 0.0),
+        torque_rate_limits_Nm_per_s=(600.0, 1000.0),
         na_torque_Nm=1e9, boost_lag_s=0.7, boost_lag_ref_rpm=1500.0, boost_lag_exponent=2.0,
         boost_lag_range_s=(0.15, 2.0), boost_release_s=0.3,
-        efficiency_asymmetric=not switched_off("efficiency_asymmetry", off),
+        efficiency_asymmetric=True,
         shuffle_hz=_shuffle(rng, 1, (2.5, 4.0), (2.5, 4.0)), shuffle_damping=_u(rng, 0.05, 0.15),
         clutch_sync=False, shift_phases_s=((0.1, 0.1), (0.1, 0.1), (0.1, 0.1)),
         alternator_W=0.0, ac_W=0.0, ac_period_s=40.0, ac_duty=0.5,
-        **_brake(off, 0.003, 150.0, 9e3, 400.0),
+        **_brake(0.003, 150.0, 9e3, 400.0),
     )
     sensors = Sensors(
         sample_rate_hz=10.0, accel_cutoff_hz=4.0, accel_specific_force=True,
@@ -221,18 +220,18 @@ def _track(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
         torque_curve_rpm=(0.0, 1500.0, 2000.0, 2500.0, 4500.0, 5500.0, 6500.0, 7000.0, 7200.0),
         torque_curve_Nm=(150.0, 150.0, 280.0, 400.0, 400.0, 380.0, 335.0, 290.0, 200.0),
         drag_torque_Nm=(15.0, 0.006), regen_torque_Nm=0.0, regen_fade_speed_mps=0.0,
-        torque_map_error=_map_error(rng, 0.02, off), throttle_gamma=(0.4, 0.6),
-        gearbox_drag_Nm=(0.0, 0.0, 0.0) if switched_off("gearbox_drag", off) else (0.5, 3e-4, 1.5e-7),
-        torque_rate_limits_Nm_per_s=(1e9, 1e9) if switched_off("rate_limit", off) else (2000.0, 3000.0),
-        na_torque_Nm=1e9 if switched_off("turbo", off) else 180.0,
+        torque_map_error=_map_error(rng, 0.02), throttle_gamma=(0.4, 0.6),
+        gearbox_drag_Nm=(0.5, 3e-4, 1.5e-7),
+        torque_rate_limits_Nm_per_s=(2000.0, 3000.0),
+        na_torque_Nm=180.0,
         boost_lag_s=0.5, boost_lag_ref_rpm=3000.0, boost_lag_exponent=2.0, boost_lag_range_s=(0.1, 1.5),
-        boost_release_s=0.2, efficiency_asymmetric=not switched_off("efficiency_asymmetry", off),
+        boost_release_s=0.2, efficiency_asymmetric=True,
         shuffle_hz=_shuffle(rng, 6, (2.5, 3.0), (3.5, 4.0)), shuffle_damping=_u(rng, 0.05, 0.15),
-        clutch_sync=not switched_off("clutch_sync", off),
+        clutch_sync=True,
         shift_phases_s=((0.01, 0.02), (0.0, 0.0), (0.03, 0.06)),
-        alternator_W=_on(off, "accessory", _u(rng, 200.0, 400.0)),
+        alternator_W=_u(rng, 200.0, 400.0),
         ac_W=0.0, ac_period_s=40.0, ac_duty=0.5,
-        **_brake(off, 0.001, 400.0, 9e3, 120.0),
+        **_brake(0.001, 400.0, 9e3, 120.0),
     )
     sensors = Sensors(
         sample_rate_hz=25.0, accel_cutoff_hz=10.0, accel_specific_force=True,
@@ -268,12 +267,24 @@ def draw_vehicle(scenario: str, rng: np.random.Generator, off: frozenset[str] = 
     for name in off:
         switched_off(name, off)  # refuses unknown names
     vehicle = _VEHICLES[scenario](rng, off)
-    car = vehicle.car
-    if switched_off("cornering", off):
-        car = replace(car, cornering_stiffness_N_per_rad=math.inf)
-    if switched_off("shuffle", off):
-        car = replace(car, shuffle_hz=())
+    zero = {name: values for name, values in _CAR_OFF.items() if name in off}
+    car = replace(vehicle.car, **{k: v for values in zero.values() for k, v in values.items()})
     return replace(vehicle, car=car)
+
+
+# what each car effect is when a benchmark switches it off (the draws were made all the same)
+_CAR_OFF: dict[str, dict] = {
+    "cornering": {"cornering_stiffness_N_per_rad": math.inf},
+    "shuffle": {"shuffle_hz": ()},
+    "gearbox_drag": {"gearbox_drag_Nm": (0.0, 0.0, 0.0)},
+    "rate_limit": {"torque_rate_limits_Nm_per_s": (1e9, 1e9)},
+    "turbo": {"na_torque_Nm": 1e9},
+    "efficiency_asymmetry": {"efficiency_asymmetric": False},
+    "clutch_sync": {"clutch_sync": False},
+    "accessory": {"alternator_W": 0.0},
+    "map_error": {"torque_map_error": (0.0, 0.0, 0.0, 0.0)},
+    "brake_fade": {"brake_mu_speed_coeff": 0.0, "brake_mu_pressure_exp": 0.0, "brake_fade_per_K": 0.0},
+}
 
 
 def _payload(rng: np.random.Generator, scenario: str) -> float:
