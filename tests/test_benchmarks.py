@@ -115,5 +115,6 @@ def test_harness_smoke(tmp_path):
     assert {"stages", "compare", "scaling", "inference", "machine"} <= set(results)
     parity = results["inference"]["parity_max_abs_mps2"]
     assert parity["fused_f64_vs_nnodely_f64 (all outputs)"] <= 1e-9
-    assert parity["fused_f32_vs_nnodely_f32 (all outputs)"] <= 1e-6
+    # float32 rounding: a few ulp (4.8e-7 each) of outputs that reach 2-4 m/s^2 on the simulated drive
+    assert parity["fused_f32_vs_nnodely_f32 (all outputs)"] <= 4e-6
     assert Path(results["stages"]["runs"][0]["argv"][3]).joinpath("metrics.json").exists()
