@@ -1,5 +1,11 @@
 """Simulated fleets for the fleet tests and benchmarks: one car per vehicle, one route per trip, a known
-payload per trip (the fair-benchmark issue's fleet scenarios will replace this).
+payload per trip.
+
+This is the fleet machinery's own fixture, not the fair benchmark: the sedan scenario with the unobservable
+and unlogged effects switched off (docs/simulator.md, `off=`), leaving the car of the earlier benchmark
+(turbo lag, rate limiter, asymmetric efficiency, brake fade) plus the known payload, so that pooling and payload
+recovery are tested on data where they are identifiable. The fair scenarios' fleets come from
+`phvehicle simulate --vehicles K --trips N`.
 
 A payload adds to the car's mass and, through the rolling resistance, to its road load A = M g f_r + spin;
 aerodynamic drag C does not change. Each trip is written as `<vehicle>/tripNN.csv` (the simulator's CSV).
@@ -7,37 +13,21 @@ aerodynamic drag C does not change. Each trip is written as `<vehicle>/tripNN.cs
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from phvehicle.datasets import simulator as sim
-from phvehicle.datasets.simulator import dynamics, parameters, route as routes, sensors, truth as truths
 
-SPIN_LOSS_N = 10.0  # as in simulator.parameters.make_car
+KEPT = ("payload", "turbo", "rate_limit", "efficiency_asymmetry", "brake_fade")
+FIXTURE_OFF = tuple(e for e in sim.EFFECTS if e not in KEPT)
 
 
-def simulate_trip(vehicle_seed: int, trip_seed: int, minutes: float, payload_kg: float,
-                  base_mass_kg: float = 1500.0) -> sim.Simulation:
+def simulate_trip(vehicle_seed: int, trip_seed: int, minutes: float, payload_kg: float) -> sim.Simulation:
     """One trip of the car drawn with `vehicle_seed`, on the route and sensors drawn with `trip_seed`."""
-    car = parameters.make_car(np.random.default_rng(vehicle_seed))
-    mass = base_mass_kg + payload_kg
-    car = dataclasses.replace(car, mass_kg=mass,
-                              road_load_A_N=mass * parameters.G * car.rolling_coefficient + SPIN_LOSS_N)
-    rng = np.random.default_rng(trip_seed)
-    driver, sens = parameters.Driver(), parameters.make_sensors(rng)
-    seconds = minutes * 60.0
-    target_m = parameters.BENCHMARK_KM * 1000.0 * minutes / parameters.BENCHMARK_MIN
-    route = routes.make_route(rng, 1.5 * target_m + 3000.0, driver)
-    route.speed_factor = routes.calibrate_speed_factor(route, driver, seconds, target_m)
-    plan = routes.speed_plan(route, driver, route.speed_factor)
-    hist = dynamics.integrate(car, driver, route, plan, int(round(seconds * parameters.INTERNAL_RATE_HZ)),
-                              dynamics._shift_durations(rng, 4096))
-    frame, corr = sensors.build_frame(rng, car, route, hist, sens)
-    truth = truths.make_truth(trip_seed, minutes, car, driver, route, sens, frame, corr)
-    truth["payload_kg"] = payload_kg
-    return sim.Simulation(frame=frame, truth=truth)
+    vehicle = sim.draw_vehicle("sedan", np.random.default_rng(vehicle_seed), FIXTURE_OFF)
+    return sim.simulate_trip(vehicle, np.random.default_rng(trip_seed), minutes, FIXTURE_OFF,
+                             {"seed": trip_seed}, payload_kg=payload_kg)
 
 
 def write_fleet(root: Path, payloads: dict[str, list[float]], minutes: float = 3.0, seed: int = 100) -> dict:

@@ -37,8 +37,8 @@ from phvehicle.datasets.simulator.truth import effect_sizes, jsonable, make_trut
 
 __all__ = [
     "BENCHMARK_KM", "BENCHMARK_MIN", "COLUMNS", "CSV_DECIMALS", "EFFECTS", "SCENARIOS", "Car", "Driver",
-    "Environment", "Route", "Sensors", "Simulation", "Vehicle", "simulate", "simulate_fleet", "write_fleet",
-    "write_simulation",
+    "Environment", "Route", "Sensors", "Simulation", "Vehicle", "draw_vehicle", "simulate", "simulate_fleet",
+    "simulate_trip", "write_fleet", "write_simulation",
 ]
 
 # logged channels per scenario (canonical names; files.py maps them onto the logger's headers)
@@ -59,11 +59,14 @@ class Simulation:
     hidden: dict | None = None
 
 
-def _simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, off: frozenset[str],
-                   meta: dict[str, Any]) -> Simulation:
+def simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, off: Iterable[str] = (),
+                  meta: dict[str, Any] | None = None, payload_kg: float | None = None) -> Simulation:
+    """One trip of a drawn vehicle (`scenarios.draw_vehicle`); `payload_kg` replaces the drawn payload."""
     if not minutes > 0.0:
         raise ValueError("minutes must be positive")
-    car, env = draw_trip(vehicle, rng, off)
+    off = frozenset(off)
+    meta = dict(meta or {})
+    car, env = draw_trip(vehicle, rng, off, payload_kg)
     driver, sens, style = vehicle.driver, vehicle.sensors, vehicle.style
     seconds = minutes * 60.0
     target_m = style.km_per_minute * 1000.0 * minutes
@@ -93,7 +96,7 @@ def simulate(seed: int = 7, minutes: float = 50.0, scenario: str = "sedan",
     off = frozenset(off)
     rng = np.random.default_rng(seed)
     vehicle = draw_vehicle(scenario, rng, off)
-    return _simulate_trip(vehicle, rng, minutes, off, {"seed": int(seed)})
+    return simulate_trip(vehicle, rng, minutes, off, {"seed": int(seed)})
 
 
 def simulate_fleet(seed: int, minutes: float, scenario: str, vehicles: int, trips: int,
@@ -108,7 +111,7 @@ def simulate_fleet(seed: int, minutes: float, scenario: str, vehicles: int, trip
         vehicle = draw_vehicle(scenario, np.random.default_rng([seed, k]), off)
         for j in range(trips):
             meta = {"seed": int(seed), "vehicle": k, "trip": j, "seed_sequence": [int(seed), k, j + 1]}
-            yield k, j, _simulate_trip(vehicle, np.random.default_rng([seed, k, j + 1]), minutes, off, meta)
+            yield k, j, simulate_trip(vehicle, np.random.default_rng([seed, k, j + 1]), minutes, off, meta)
 
 
 def trip_folder(k: int, j: int) -> str:

@@ -297,10 +297,14 @@ def _payload(rng: np.random.Generator, scenario: str) -> float:
     return passengers * OCCUPANT_KG + luggage + fuel
 
 
-def draw_trip(vehicle: Vehicle, rng: np.random.Generator, off: frozenset[str] = frozenset()) -> tuple[Car, Environment]:
-    """The trip's car (payload, air density, tyre temperature, accessory use) and weather."""
+def draw_trip(vehicle: Vehicle, rng: np.random.Generator, off: frozenset[str] = frozenset(),
+              payload_kg: float | None = None) -> tuple[Car, Environment]:
+    """The trip's car (payload, air density, tyre temperature, accessory use) and weather; `payload_kg`
+    replaces the drawn payload (the draw is made all the same)."""
     car = vehicle.car
     payload = _on(off, "payload", _payload(rng, vehicle.scenario))
+    if payload_kg is not None:
+        payload = float(payload_kg)
     ambient = _u(rng, 0.0, 30.0)
     # ISA pressure at 150-450 m and the ideal-gas law: 1.15-1.26 kg/m^3 over 0-30 C
     rho = 1.225 * 288.15 / (273.15 + ambient) * math.exp(-_u(rng, 150.0, 450.0) / 8400.0)
