@@ -44,9 +44,11 @@ def point_from_metrics(label: str, metrics: Mapping[str, Any]) -> RoadLoadPoint 
     truth = metrics.get("truth") or {}
     a_err, c_err = truth.get("road_load_A_rel_error"), truth.get("road_load_C_rel_error")
     flagged = bool({"road_load_A_N", "road_load_C_N_per_mps2"} & set(metrics["uncertainty"].get("not_identified") or {}))
+    def true_value(value: float, err: float | None) -> float | None:  # a value at its bound 0 hides the truth
+        return value / (1.0 + err) if err is not None and 1.0 + err != 0.0 else None
+
     return RoadLoadPoint(label, a["value"], a["lo"], a["hi"], c["value"], c["lo"], c["hi"],
-                         a["value"] / (1.0 + a_err) if a_err is not None else None,
-                         c["value"] / (1.0 + c_err) if c_err is not None else None, flagged)
+                         true_value(a["value"], a_err), true_value(c["value"], c_err), flagged)
 
 
 def fig_road_load(points: Sequence[RoadLoadPoint]) -> Figure:
@@ -58,7 +60,10 @@ def fig_road_load(points: Sequence[RoadLoadPoint]) -> Figure:
                                               label="typical passenger car (coast-down)"))
     for i, p in enumerate(points):
         colour = "tab:orange" if p.flagged else "tab:red"
-        ax.errorbar([p.A], [p.C], xerr=[[p.A - p.A_lo], [p.A_hi - p.A]], yerr=[[p.C - p.C_lo], [p.C_hi - p.C]],
+        # a percentile interval need not contain the point estimate: bars end at the estimate then
+        xerr = [[max(p.A - p.A_lo, 0.0)], [max(p.A_hi - p.A, 0.0)]]
+        yerr = [[max(p.C - p.C_lo, 0.0)], [max(p.C_hi - p.C, 0.0)]]
+        ax.errorbar([p.A], [p.C], xerr=xerr, yerr=yerr,
                     fmt="o", ms=4, color=colour, capsize=3, lw=1,
                     label=("identified, 95 % interval" if not p.flagged else "not identified") if i == 0 or
                     p.flagged != points[0].flagged else None)
