@@ -250,15 +250,22 @@ def test_gradient_stage1_matches_lsq_closely(short_drive_dir):
     assert rm["grad"] < 1.15 * rm["lsq"]
 
 
-def test_parallel_and_sequential_protocols_are_identical(short_drive_dir):
+def test_parallel_and_sequential_protocols_are_identical(tmp_path):
     """The final residual trained in a child process alongside the selection, stopped at the selected
-    epoch, equals the sequential protocol's (trained for exactly that many epochs) bit for bit."""
+    epoch, equals the sequential protocol's (trained for exactly that many epochs) bit for bit.
+
+    Its own fixture: a residual must be selected for there to be something to compare, so the drive is the
+    sedan with the unobservable effects off (on the fair benchmark's 8-minute drive 12 epochs may not beat
+    the backbone, and epoch 0 is then rightly selected)."""
     from dataclasses import replace
 
     from phvehicle.datasets.io import load_drive
+    from phvehicle.datasets.simulator import EFFECTS, simulate, write_simulation
     from phvehicle.training.pipeline import fit
 
-    drive, spec = load_drive(short_drive_dir / "drive.csv"), load_spec()
+    kept = ("payload", "turbo", "rate_limit", "efficiency_asymmetry", "brake_fade")
+    csv, _ = write_simulation(simulate(11, 8.0, off=[e for e in EFFECTS if e not in kept]), tmp_path)
+    drive, spec = load_drive(csv), load_spec()
     cfg = replace(TrainConfig(), max_epochs=12, patience=4)
     par = fit(drive, spec, cfg, blackbox=False, parallel=True)
     seq = fit(drive, spec, cfg, blackbox=False, parallel=False)
