@@ -44,9 +44,12 @@ def _positive(text: str) -> float:
 
 
 def _data_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--columns", metavar="MAP", help="map contract names to your columns, e.g. vel=Speed,acc=accx,brk=none")
+    p.add_argument("--columns", metavar="MAP", help=(
+        "map contract names to your columns, with an optional unit: vel=Speed:kmh,acc=AccX,rpm=Engine Speed,brk=none "
+        "(units in header names such as 'Velocity [km/h]' are recognised)"))
     p.add_argument("--drop-invalid", action="store_true", help="drop rows with NaN/inf (reported) instead of failing")
-    p.add_argument("--resample", action="store_true", help="resample a log that is not at 20 Hz onto a 20 Hz grid")
+    p.add_argument("--resample", action="store_true",
+                   help="accepted for compatibility: logs at 5-200 Hz are always resampled (anti-aliased) onto 20 Hz")
 
 
 def _training_options(p: argparse.ArgumentParser) -> None:
@@ -237,6 +240,12 @@ def inspect_summary(drive: Any, smoothing_m: float) -> dict[str, Any]:
         "duration_s": drive.n * drive.dt,
         "segments": int(drive.frame["segment"].nunique()),
         "gears": sorted(int(g) for g in np.unique(drive.column("gear"))) if drive.has("gear") else [],
+        "channels": sorted(drive.present),
+        "gear_source": drive.gear_source,
+        "gear_ratios_rpm_per_mps": {str(g): r for g, r in drive.gear_ratios.items()},
+        "conversions": sorted({c.describe() for c in drive.conversions}),
+        "trips": [{"file": t.source, "samples": t.stop - t.start,
+                   "segments": int(drive.frame["segment"].iloc[t.start:t.stop].nunique())} for t in drive.trip_list()],
         "speed_range_mps": [float(v.min()), float(v.max())],
         "absent_columns": sorted(drive.absent),
         "has_truth": drive.has_truth,
@@ -257,7 +266,14 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         return 0
     print(f"{info['source']}: {info['format']} format, {info['n_samples']} samples at {info['sample_rate_hz']:.0f} Hz "
           f"({info['duration_s']:.1f} s, {info['distance_km']:.3f} km, {info['segments']} segment(s))")
-    print(f"  gears {info['gears']}, speed {info['speed_range_mps'][0]:.2f}-{info['speed_range_mps'][1]:.2f} m/s")
+    print(f"  channels {', '.join(info['channels'])}; absent {', '.join(info['absent_columns']) or 'none'}")
+    gears = f"gears {info['gears']}" + (" (derived from rpm / vel)" if info["gear_source"] == "rpm" else "")
+    print(f"  {gears}, speed {info['speed_range_mps'][0]:.2f}-{info['speed_range_mps'][1]:.2f} m/s")
+    for conversion in info["conversions"]:
+        print(f"  unit: {conversion}")
+    if len(info["trips"]) > 1:
+        for trip in info["trips"]:
+            print(f"  trip {Path(trip['file']).name}: {trip['samples']} samples, {trip['segments']} segment(s)")
     print(f"  official training ends at {info['train_end_km']:.3f} km (fit to {info['fit_end_km']:.3f} km)")
     print(f"  bias b* = {info['bias_b_star']:.5f} m/s^2; integrated speed RMSE raw {info['vel_rmse_raw']:.3f} m/s "
           f"(drift {info['vel_drift_raw']:.3f}), corrected {info['vel_rmse_corrected']:.3f} m/s "

@@ -343,9 +343,13 @@ def test_missing_required_column(tmp_path: Path, column: str) -> None:
     assert f"{column}=none" not in message  # these cannot be declared absent
 
 
-@pytest.mark.parametrize("column", ["brk", "gear", "alt"])
-def test_missing_declarable_column_suggests_none(tmp_path: Path, column: str) -> None:
-    expect_error(write(tmp_path, generic().drop(columns=column)), column, None, rf"--columns {column}=none")
+@pytest.mark.parametrize("column, meaning", [("brk", "the brake channel is off"), ("gear", "single speed"),
+                                             ("alt", "a flat road is assumed")])
+def test_missing_optional_column_is_absent_with_a_note(tmp_path: Path, column: str, meaning: str) -> None:
+    drive = load_drive(write(tmp_path, generic().drop(columns=column)))
+    assert column in drive.absent and column not in drive.present and not drive.has(column)
+    assert column not in drive.frame.columns
+    assert any(meaning in note and f"({column} not in the file)" in note for note in drive.notes), drive.notes
 
 
 def test_non_numeric_value(tmp_path: Path) -> None:
@@ -425,47 +429,53 @@ def test_time_unsorted(tmp_path: Path) -> None:
     expect_error(write(tmp_path, df), "time", 61, "not strictly increasing", resample=True)
 
 
-def test_time_off_rate(tmp_path: Path) -> None:
+def test_time_rate_outside_accepted_range(tmp_path: Path) -> None:
     df = generic()
-    df["time"] = np.arange(len(df)) * 0.1
-    expect_error(write(tmp_path, df), "time", 1, r"sample rate 10 Hz", r"--resample")
+    df["time"] = np.arange(len(df)) * 0.5
+    expect_error(write(tmp_path, df), "time", None, r"sample rate 2 Hz \(median step 0.5 s\) is outside the accepted 5-200 Hz")
 
 
 def test_time_in_milliseconds(tmp_path: Path) -> None:
     df = generic()
     df["time"] = np.arange(len(df)) * 50.0
-    expect_error(write(tmp_path, df), "time", None, "looks like milliseconds")
+    expect_error(write(tmp_path, df), "time", None, "looks like milliseconds", r"--columns time=<file column>:ms")
 
 
 def test_resample_off_rate(tmp_path: Path) -> None:
     df = generic()
     df["time"] = np.arange(len(df)) * 0.1
-    drive = load_drive(write(tmp_path, df), resample=True)
+    drive = load_drive(write(tmp_path, df))
     vel, gear = drive.frame["vel"].to_numpy(), drive.frame["gear"].to_numpy()
     assert drive.n == 2 * len(df) - 1
-    np.testing.assert_allclose(vel[::2], df["vel"])
-    np.testing.assert_allclose(vel[1::2], 0.5 * (df["vel"].to_numpy()[:-1] + df["vel"].to_numpy()[1:]))
+    inner = slice(20, -20)  # away from the filter's edges; a band-limited filter departs from linear by < 1 cm/s at the kinks
+    np.testing.assert_allclose(vel[::2][inner], df["vel"].to_numpy()[inner], atol=1e-2)
+    mid = 0.5 * (df["vel"].to_numpy()[:-1] + df["vel"].to_numpy()[1:])
+    np.testing.assert_allclose(vel[1::2][inner], mid[inner], atol=1e-2)
     np.testing.assert_array_equal(gear[1::2], df["gear"].to_numpy()[:-1])  # previous value
     np.testing.assert_allclose(drive.frame["time"], np.arange(drive.n) * DT)
-    assert any("resampled 200 rows at 10 Hz" in note for note in drive.notes)
+    assert any("resampled (anti-aliased polyphase FIR) 200 rows at 10 Hz" in note for note in drive.notes)
 
 
-def test_time_gap(tmp_path: Path) -> None:
+def test_time_gap_starts_a_new_segment(tmp_path: Path) -> None:
     df = generic().drop(index=range(100, 110)).reset_index(drop=True)
-    expect_error(write(tmp_path, df), "time", 100, r"gap\(s\) longer than 1.5 dt", r"longest 0.55 s", r"--resample")
+    drive = load_drive(write(tmp_path, df))
+    assert drive.frame["segment"].value_counts().sort_index().tolist() == [100, len(df) - 100]
+    np.testing.assert_allclose(drive.frame["vel"], df["vel"])  # on the 20 Hz grid: rows kept as they are
+    assert any(re.search(r"gap\(s\) longer than 4 sample steps .* first at line\(s\) 102 .* longest 0.55 s; "
+                         r"each starts a new segment", note) for note in drive.notes), drive.notes
 
 
 def test_resample_bridges_gap(tmp_path: Path) -> None:
     full = generic()
-    df = full.drop(index=range(100, 110)).reset_index(drop=True)
-    drive = load_drive(write(tmp_path, df), resample=True)
-    assert drive.n == len(full)
-    kept = np.setdiff1d(np.arange(len(full)), range(100, 110))
+    df = full.drop(index=range(100, 102)).reset_index(drop=True)  # a step of 3 dt: bridged
+    drive = load_drive(write(tmp_path, df))
+    assert drive.n == len(full) and drive.frame["segment"].nunique() == 1
+    kept = np.setdiff1d(np.arange(len(full)), range(100, 102))
     np.testing.assert_allclose(drive.frame["vel"].to_numpy()[kept], full["vel"].to_numpy()[kept])
-    inside = drive.frame["vel"].to_numpy()[99:111]
-    assert np.all(np.diff(inside) > 0)  # linear between rows 99 and 110
-    assert (drive.frame["gear"].to_numpy()[100:110] == full["gear"][99]).all()
-    assert any("bridged 1 gap(s)" in note for note in drive.notes)
+    inside = drive.frame["vel"].to_numpy()[99:103]
+    np.testing.assert_allclose(np.diff(inside), np.diff(inside)[0])  # linear between rows 99 and 103
+    assert (drive.frame["gear"].to_numpy()[100:102] == full["gear"][99]).all()
+    assert any("interpolated" in note and "bridged 1 short gap(s) up to 0.15 s" in note for note in drive.notes)
 
 
 def test_resample_does_not_bridge_dropped_rows(tmp_path: Path) -> None:
@@ -504,7 +514,7 @@ def test_bad_gear(tmp_path: Path, value: float, pattern: str) -> None:
 def test_speed_in_kmh(tmp_path: Path) -> None:
     df = generic()
     df.loc[5:, "vel"] = df.loc[5:, "vel"] * 3.6 + MAX_SPEED_MPS
-    expect_error(write(tmp_path, df), "vel", 5, r"looks like km/h, convert to m/s")
+    expect_error(write(tmp_path, df), "vel", 5, r"looks like km/h; state the unit with --columns vel=<file column>:kmh")
 
 
 def test_negative_brake(tmp_path: Path) -> None:

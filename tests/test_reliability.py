@@ -251,7 +251,8 @@ CASES: list[Case] = [
     Case("missing column acc", "columns", lambda d: _plain(d.drop(columns="acc")), Reject("acc", None, "missing required")),
     Case("missing columns vel and trq", "columns", lambda d: _plain(d.drop(columns=["vel", "trq"])),
          Reject("vel", None, r"missing required column\(s\) 'vel'.*'trq'")),
-    Case("missing column brk", "columns", lambda d: _plain(d.drop(columns="brk")), Reject("brk", None, "brk=none")),
+    Case("missing column brk", "columns", lambda d: _plain(d.drop(columns="brk")),
+         Accept(note="the brake channel is off"), BRK_REQUIRED, BRK_REQUIRED),
     Case("brk declared absent (--columns brk=none)", "columns",
          lambda d: _plain(d.drop(columns="brk"), ["--columns", "brk=none"]), Accept(), BRK_REQUIRED, BRK_REQUIRED),
     Case("missing time column", "columns", lambda d: _plain(d.drop(columns="time")),
@@ -281,15 +282,15 @@ CASES: list[Case] = [
          Reject("time", 103, "not strictly increasing")),
     Case("unsorted time", "time", lambda d: _plain(_unsorted(d)), Reject("time", 203, "not strictly increasing")),
     Case("gap in time (2 s)", "time", lambda d: _plain(d.assign(time=d.time + 2.0 * (d.index >= 1000))),
-         Reject("time", 1002, "gap")),
-    Case("gap in time with --resample", "time",
-         lambda d: _plain(d.assign(time=d.time + 2.0 * (d.index >= 1000)), ["--resample"]),
-         Accept(note="bridged 1 gap(s)")),
-    Case("wrong sample rate (10 Hz)", "time", lambda d: _plain(d.iloc[::2]), Reject("time", 3, "sample rate 10 Hz")),
-    Case("wrong sample rate with --resample", "time", lambda d: _plain(d.iloc[::2], ["--resample"]),
-         Accept(note="resampled 2400 rows at 10 Hz")),
+         Accept(note="each starts a new segment")),
+    Case("short gap in time (0.1 s)", "time", lambda d: _plain(d.assign(time=d.time + 0.1 * (d.index >= 1000))),
+         Accept(note="bridged 1 short gap(s)")),
+    Case("10 Hz log", "time", lambda d: _plain(d.iloc[::2]), Accept(note="resampled (anti-aliased polyphase FIR) 2400 rows at 10 Hz")),
+    Case("10 Hz log with --resample (no effect)", "time", lambda d: _plain(d.iloc[::2], ["--resample"]),
+         Accept(note="resampled (anti-aliased polyphase FIR) 2400 rows at 10 Hz")),
+    Case("4 Hz log", "time", lambda d: _plain(d.iloc[::5]), Reject("time", 3, "sample rate 4 Hz")),
     Case("time scaled by 2 (inconsistent with vel and acc)", "time", lambda d: _plain(d.assign(time=d.time * 2)),
-         Reject("time", 3, "sample rate 10 Hz")),
+         Reject("time", None, "runs too fast for vel and acc")),
     Case("time in milliseconds", "time", lambda d: _plain(d.assign(time=d.time * 1000)),
          Reject("time", None, "milliseconds")),
     Case("time jitter below 2 %", "time", lambda d: _plain(_jitter(d)), Accept(same=True)),
@@ -572,19 +573,21 @@ def variants(draw, base: pd.DataFrame) -> Variant:
         else:
             t[row - 1], t[row] = t[row], t[row - 1]
         return Variant(kind, df.assign(time=t), expect=Reject("time", row + 2, "not strictly increasing"))
-    if kind == "time_gap":
-        row, extra = draw(st.integers(1, n - 1)), draw(st.floats(0.03, 30.0))
+    if kind == "time_gap":  # up to 3 missing samples are bridged, a longer gap starts a segment
+        row, extra = draw(st.integers(1, n - 1)), draw(st.one_of(st.floats(0.03, 0.14), st.floats(0.16, 30.0)))
         df = df.assign(time=df["time"] + extra * (df.index >= row))
-        if draw(st.booleans()):
-            return Variant(kind, df, args=["--resample"], expect=Accept(note="bridged 1 gap(s)"))
-        return Variant(kind, df, expect=Reject("time", row + 2, "gap"))
+        args = ["--resample"] if draw(st.booleans()) else []  # no effect any more
+        if extra < 0.15:
+            return Variant(kind, df, args=args, expect=Accept(note="bridged 1 short gap(s)"))
+        return Variant(kind, df, args=args, expect=Accept(note="each starts a new segment"), segments=2)
     if kind == "rate":
         if draw(st.booleans()):  # logged at a lower rate: every m-th sample, true time stamps
-            df = df.iloc[::draw(st.integers(2, 5))]
-            if draw(st.booleans()):
-                return Variant(kind, df, args=["--resample"], expect=Accept(note="resampled"))
-        else:  # time stamps scaled (a wrong clock)
-            df = df.assign(time=df["time"] * draw(st.one_of(st.floats(0.25, 0.97), st.floats(1.03, 8.0))))
+            m = draw(st.integers(2, 5))
+            df = df.iloc[::m]
+            if m <= 4:  # 10, 6.7, 5 Hz are resampled
+                return Variant(kind, df, expect=Accept(note="resampled (anti-aliased polyphase FIR)"))
+        else:  # time stamps scaled (a wrong clock) to a rate outside 5-200 Hz
+            df = df.assign(time=df["time"] * draw(st.one_of(st.floats(0.05, 0.095), st.floats(4.2, 8.0))))
         return Variant(kind, df, expect=Reject("time", 3, "sample rate"))
     if kind == "gear":
         value = draw(st.one_of(st.sampled_from([0, 7, 2.5, -1, 12, 13, 1e9, -0.5]), st.floats(-20, 20)))
@@ -626,16 +629,18 @@ def variants(draw, base: pd.DataFrame) -> Variant:
             return Variant(kind, df, expect=Reject("vel", None, "never moves"))
         return Variant(kind, df)
     if kind == "columns":
-        required = ["vel", "trq", "brk", "gear", "alt", "acc"]
-        drop = draw(st.lists(st.sampled_from(required), unique=True, max_size=3))
+        required = ["vel", "trq", "acc"]
+        drop = draw(st.lists(st.sampled_from(["vel", "trq", "brk", "gear", "alt", "acc"]), unique=True, max_size=3))
         extra = draw(st.lists(st.text("abcdefghijklmnopqrstuvwxyzÄÖÜßé_", min_size=1, max_size=6), unique=True,
                               max_size=3))
         for j, name in enumerate(extra):
             df[f"x_{name}"] = draw(st.sampled_from(["text", 1.5, np.nan, "1,2"]))
         df = df.drop(columns=drop)
-        if drop:
+        if set(drop) & set(required):
             first = next(c for c in required if c in drop)
             return Variant(kind, df, expect=Reject(first, None, "missing required"))
+        if drop:  # an optional channel the file lacks is absent, with a note
+            return Variant(kind, df, expect=Accept(note=f"({sorted(drop)[0]} not in the file)"))
         return Variant(kind, df, expect=Accept(same=True))
     if kind == "format":
         sep = draw(st.sampled_from([",", ";", "\t"]))

@@ -17,12 +17,17 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from . import units
+from .resample import resample_segment
 from .schema import (
+    ABSENT_MEANING,
     ALT_WINDOW_COLUMNS,
     DT,
     GENERIC_COLUMNS,
     MAX_GEAR,
+    MAX_RATE_HZ,
     MAX_SPEED_MPS,
+    MIN_RATE_HZ,
     NEGATIVE_SPEED_NOISE,
     RATE_TOLERANCE,
     SAMPLE_RATE_HZ,
@@ -30,6 +35,7 @@ from .schema import (
     TRUTH_PREFIX,
     DataError,
     Drive,
+    Trip,
     first_rows,
 )
 
@@ -48,11 +54,16 @@ UNIT_WINDOW = 20  # samples (1 s)
 UNIT_MIN_WINDOWS = 200  # fewer moving windows: too little to judge
 UNIT_MIN_CORRELATION = 0.9
 UNIT_BANDS = (  # slope band -> column, diagnosis (a slope near 1 is consistent)
-    (2.0, 2.5, "vel", "vel looks like mph, convert to m/s (multiply by 0.447)"),
-    (3.0, 4.3, "vel", "vel looks like km/h (or ft/s), convert to m/s (divide by 3.6, or multiply by 0.3048)"),
-    (7.5, 12.5, "acc", "acc looks like it is in g, convert to m/s^2 (multiply by 9.81)"),
+    (2.0, 2.5, "vel", "vel looks like mph; state the unit with --columns vel=<file column>:mph"),
+    (3.0, 4.3, "vel", "vel looks like km/h (or ft/s); state the unit with --columns vel=<file column>:kmh"),
+    (7.5, 12.5, "acc", "acc looks like it is in g; state the unit with --columns acc=<file column>:g"),
+    (0.2, 0.75, "time", "the time column runs too fast for vel and acc: check its unit or clock (or is acc in ft/s^2?)"),
+    (1.35, 1.9, "time", "the time column runs too slow for vel and acc: check its unit or clock"),
 )
-GAP_FACTOR = 1.5  # a time step longer than GAP_FACTOR * DT is a gap
+GAP_FACTOR = 1.5  # a time step longer than GAP_FACTOR x the median step misses samples (bridged by interpolation)
+SEGMENT_GAP_FACTOR = 4.0  # a step longer than this x the median step (3 or more missing samples) starts a segment
+JITTER_TOLERANCE = 0.1  # a 20 Hz log whose steps all lie within dt (1 +- this) is used as is
+EPOCH_S = 1e8  # a time column starting beyond this many seconds (about 3 years) is absolute epoch time
 GEAR_INTEGER_TOL = 1e-6
 CANONICAL_COLUMNS: tuple[str, ...] = (*GENERIC_COLUMNS, *ALT_WINDOW_COLUMNS)
 _DELIMITERS = (",", ";", "\t")
@@ -66,9 +77,10 @@ _SHOWN_COLUMNS = 30
 
 
 def parse_column_map(text: str | None) -> dict[str, str]:
-    """'vel=Speed,acc=accx,brk=none' -> {'vel': 'Speed', 'acc': 'accx', 'brk': 'none'}.
+    """'vel=Speed:kmh,acc=accx,brk=none' -> {'vel': 'Speed:kmh', 'acc': 'accx', 'brk': 'none'}.
 
-    Raises DataError on bad syntax or unknown canonical names.
+    A `:unit` suffix states the file column's unit (see `units.py`). Raises DataError on bad syntax,
+    unknown canonical names and unknown units.
     """
     if text is None or not text.strip():
         return {}
@@ -101,7 +113,12 @@ def _check_column_map(columns: dict[str, str]) -> dict[str, str]:
             raise DataError(f"--columns: empty file column for '{key}'")
         if value == NONE and not GENERIC_COLUMNS.get(key, ("", True, False))[2]:
             raise DataError(f"--columns: '{key}' is required and cannot be declared {key}=none")
-    sources = [_norm(v) for v in out.values() if v != NONE]
+        name, unit = units.split_stated_unit(value)
+        if unit is not None:
+            if not name or name.lower() == NONE:
+                raise DataError(f"--columns '{key}={value}': a unit needs a file column, e.g. {key}=<file column>:{unit}")
+            units.resolve(key, unit, f"--columns '{key}={value}'")
+    sources = [_norm(units.split_stated_unit(v)[0]) for v in out.values() if v != NONE]
     twice = sorted({s for s in sources if sources.count(s) > 1})
     if twice:
         raise DataError(f"--columns: file column '{twice[0]}' is mapped to more than one canonical name")
@@ -132,35 +149,55 @@ def load_drive(
 ) -> Drive:
     """Load a CSV file or a folder of CSV files into a validated `Drive` on the 20 Hz grid.
 
-    `columns` maps canonical names to file columns (`{'vel': 'Speed', 'brk': 'none'}`, see
-    `parse_column_map`). `drop_invalid` drops rows holding NaN/inf (each dropped block starts a new
-    segment); `resample` interpolates an irregular or off-rate time column onto the 20 Hz grid;
-    `min_samples` is the shortest accepted file (the model's history window).
+    `columns` maps canonical names to file columns, optionally with a unit (`{'vel': 'Speed:kmh',
+    'brk': 'none'}`, see `parse_column_map`). `drop_invalid` drops rows holding NaN/inf (each dropped
+    block starts a new segment); `min_samples` is the shortest accepted file (the model's history
+    window). Logs at 5-200 Hz are resampled onto the 20 Hz grid with an anti-aliasing filter; `resample`
+    is accepted for compatibility and changes nothing. Without a gear column, an `rpm` column gives
+    derived gears (`gears.derive_gears`).
     """
+    from .gears import derive_gears
+
     colmap = _check_column_map(columns or {})
     root = Path(path)
     files, official = _source_files(root)
-    opts = _Options(colmap, drop_invalid, resample, min_samples)
+    opts = _Options(colmap, drop_invalid, min_samples)
     pieces = [_load_file(f, opts) for f in files]
     _check_same_layout(pieces)
-    frame = _concat(pieces)
-    return Drive(
+    frame, trips = _concat(pieces)
+    declared = {k for k, v in colmap.items() if v == NONE and k != "time"}
+    missing = {c for c, (_, required, _) in GENERIC_COLUMNS.items()
+               if c not in ("time", "rpm") and not required and c not in frame.columns}
+    if pieces[0].format == "benchmark":
+        missing.discard("alt")
+    notes = [note for p in pieces for note in p.notes]
+    drive = Drive(
         frame=frame,
         source=str(root),
         format=pieces[0].format,
         dt=DT,
-        absent=frozenset(k for k, v in colmap.items() if v == NONE and k != "time"),
+        absent=frozenset(declared | missing),
         official_split=len(pieces[0].frame) if official else None,
         truth=_read_truth(root if root.is_dir() else root.parent),
-        notes=[note for p in pieces for note in p.notes],
+        notes=notes,
+        conversions=[c for p in pieces for c in p.conversions],
+        trips=trips,
+        gear_source="column" if "gear" in frame.columns else None,
     )
+    if drive.gear_source is None and drive.has("rpm") and "gear" not in declared:
+        derive_gears(drive)
+    for column in sorted(missing - {"rpm"}):
+        if column == "gear" and drive.gear_source == "rpm":
+            continue
+        how = "declared absent" if column in declared else "not in the file"
+        notes.append(f"{root}: {ABSENT_MEANING[column]} ({column} {how})")
+    return drive
 
 
 @dataclass(frozen=True)
 class _Options:
     columns: dict[str, str]
     drop_invalid: bool
-    resample: bool
     min_samples: int
 
 
@@ -172,6 +209,7 @@ class _Piece:
     format: str
     source: str
     notes: list[str] = field(default_factory=list)
+    conversions: list[units.Conversion] = field(default_factory=list)
 
 
 def _source_files(root: Path) -> tuple[list[Path], bool]:
@@ -202,15 +240,17 @@ def _check_same_layout(pieces: list[_Piece]) -> None:
             )
 
 
-def _concat(pieces: list[_Piece]) -> pd.DataFrame:
-    """Concatenate files, renumber segments globally and regenerate time as k*dt."""
-    frames, offset = [], 0
+def _concat(pieces: list[_Piece]) -> tuple[pd.DataFrame, list[Trip]]:
+    """Concatenate files, renumber segments globally and regenerate time as k*dt; one trip per file."""
+    frames, trips, offset, start = [], [], 0, 0
     for p in pieces:
         frames.append(p.frame.assign(segment=p.frame["segment"] + offset))
         offset = int(frames[-1]["segment"].iloc[-1]) + 1
+        trips.append(Trip(p.source, start, start + len(p.frame)))
+        start += len(p.frame)
     frame = pd.concat(frames, ignore_index=True)
     frame.insert(0, "time", np.arange(len(frame), dtype=np.float64) * DT)
-    return frame
+    return frame, trips
 
 
 def _read_truth(folder: Path) -> dict[str, Any] | None:
@@ -269,10 +309,13 @@ def _load_file(path: Path, opts: _Options) -> _Piece:
 def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     src = str(path)
     header = _sniff(path, encoding)
-    fmt, selected = _select_columns(src, header.names, opts.columns)
+    fmt, selected, conversions = _select_columns(src, header.names, opts.columns)
     raw = _read_table(path, encoding, header, selected)
     values = _to_numeric(src, raw, header, selected)
     values = _strip_trailing_blank(values)
+    for conv in conversions:
+        if conv.factor != 1.0:
+            values[conv.column] = values[conv.column] * conv.factor
     n = len(next(iter(values.values())))
     if n == 0:
         raise DataError(f"{src}: header only, no data rows (only empty fields after line {header.skip})")
@@ -284,7 +327,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     notes: list[str] = []
     values, segment = _handle_invalid(values, rows, opts.drop_invalid, notes)
     _check_values(values, rows, notes)
-    values, segment = _check_time(values, segment, rows, opts.resample, notes)
+    values, segment = _check_time(values, segment, rows, notes)
     _check_units(values, segment, rows)
     if fmt == "generic" and "time" not in values:
         notes.append(f"{src}: no time column, 20 Hz assumed")
@@ -294,49 +337,98 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
             f"{src}: only {len(frame)} sample(s) remain after cleaning, fewer than "
             f"min_samples={opts.min_samples} (the model's history window)"
         )
-    return _Piece(frame, fmt, src, notes)
+    return _Piece(frame, fmt, src, notes, conversions)
 
 
 def _sniff(path: Path, encoding: str) -> _Header:
-    """Find the header line (skipping leading blank lines), the delimiter and the decimal mark."""
+    """Find the header line, the delimiter and the decimal mark.
+
+    Leading blank lines are skipped. Lines starting with `#` before the data are comments, except the
+    last one when the next line already holds numbers: then it is the header (`# time(s),x(m),...`).
+    """
     with open(path, encoding=encoding, newline="") as fh:
-        skip, line = 1, fh.readline()
-        while line and not line.strip(" \t\r\n\ufeff"):
-            skip, line = skip + 1, fh.readline()
-        if not line:
+        skip, line, comment = 0, "", None
+        while True:
+            line = fh.readline()
+            skip += 1
+            if not line:
+                break
+            text = line.strip(" \t\r\n\ufeff")
+            if not text:
+                continue
+            if text.startswith("#"):
+                comment = (skip, text.lstrip("#").strip())
+                continue
+            break
+        if not line and comment is None:
             raise DataError(f"{path}: empty file (no header line, no data)")
         sample = [fh.readline() for _ in range(20)]
+        if comment is not None and (not line or _looks_numeric(line)):
+            if line:
+                sample = [line, *sample]
+            skip, line = comment[0], comment[1]
         has_data = any(s.strip() for s in sample) or any(s.strip() for s in fh)
     if not has_data:
         raise DataError(f"{path}: header only, no data rows (line {skip} is the header)")
+    line = line.lstrip("\ufeff")
     sep = max(_DELIMITERS, key=line.count)
-    names = [n.strip() for n in next(csv.reader([line.lstrip("\ufeff")], delimiter=sep))]
+    names = [n.strip() for n in next(csv.reader([line], delimiter=sep))]
     decimal = "," if sep != "," and any("," in s for s in sample) else "."
     return _Header(names, skip, sep, decimal)
 
 
-def _select_columns(src: str, names: list[str], colmap: dict[str, str]) -> tuple[str, dict[str, int]]:
-    """Decide the format and map canonical (and `true_*`) names to header positions."""
+def _looks_numeric(line: str) -> bool:
+    """True when the first field of a line is a number (a data line, not a header)."""
+    sep = max(_DELIMITERS, key=line.count)
+    first = line.strip(" \t\r\n\ufeff").split(sep)[0].strip().strip("\"'")
+    try:
+        float(first.replace(",", ".") if sep != "," else first)
+    except ValueError:
+        return False
+    return True
+
+
+def _select_columns(src: str, names: list[str], colmap: dict[str, str]
+                    ) -> tuple[str, dict[str, int], list[units.Conversion]]:
+    """Decide the format, map canonical (and `true_*`) names to header positions and read their units.
+
+    A mapped file column matches a header name exactly or, failing that, the header name without its unit
+    (`vel=Velocity` finds `Velocity [km/h]`); an unmapped canonical name matches the same way (`vel [km/h]`).
+    """
     norm = [_norm(n) for n in names]
-    mapped = {k: _norm(v) for k, v in colmap.items() if v != NONE}
-    taken = set(mapped.values())
+    bare = [_norm(units.split_header_unit(_trim(n))[0]) for n in names]
+
+    def match(want: str) -> list[int]:
+        want = _norm(want)
+        return [i for i, n in enumerate(norm) if n == want] or [i for i, n in enumerate(bare) if n == want]
+
     selected: dict[str, int] = {}
-    for canon in CANONICAL_COLUMNS:
-        if colmap.get(canon) == NONE:
+    stated: dict[str, str | None] = {}
+    for canon, value in colmap.items():  # mapped columns first: they claim their file columns
+        if value == NONE:
             continue
-        want = mapped.get(canon, canon)
-        if canon not in mapped and want in taken:
-            continue  # this file column was mapped to another canonical name
-        hits = [i for i, n in enumerate(norm) if n == want]
+        hits, unit = match(value), None
+        if not hits:  # 'Speed:kmh' is the column 'Speed' in km/h (unless a column is named 'Speed:kmh')
+            name, unit = units.split_stated_unit(value)
+            hits = match(name) if unit is not None else []
+            if not hits:
+                raise DataError(
+                    f"{src}: column '{name if unit is not None else value}' given for '{canon}' in --columns is not "
+                    f"in the file; columns found: {_shown(names)}"
+                )
         if len(hits) > 1:
-            raise DataError(f"{src}: column '{want}' appears {len(hits)} times in the header")
+            raise DataError(f"{src}: column '{_trim(names[hits[0]])}' appears {len(hits)} times in the header")
+        selected[canon], stated[canon] = hits[0], unit
+    claimed = set(selected.values())
+    for canon in CANONICAL_COLUMNS:
+        if canon in colmap:
+            continue
+        hits = [i for i in match(canon) if i not in claimed]
+        if len(hits) > 1:
+            raise DataError(f"{src}: column '{canon}' appears {len(hits)} times in the header")
         if hits:
             selected[canon] = hits[0]
-        elif canon in mapped:
-            raise DataError(
-                f"{src}: column '{colmap[canon]}' given for '{canon}' in --columns is not in the file; "
-                f"columns found: {_shown(names)}"
-            )
+    taken = {norm[i] for i in selected.values()}
     for i, n in enumerate(norm):
         if n.startswith(TRUTH_PREFIX) and n not in taken:
             known = {c.casefold(): c for c in TRUTH_COLUMNS}
@@ -345,7 +437,30 @@ def _select_columns(src: str, names: list[str], colmap: dict[str, str]) -> tuple
     drop = ("alt",) if fmt == "benchmark" else ALT_WINDOW_COLUMNS
     selected = {k: v for k, v in selected.items() if k not in drop}
     _require(src, fmt, selected, colmap, names)
-    return fmt, selected
+    conversions = [_conversion(src, c, names[i], stated.get(c)) for c, i in selected.items()
+                   if c in GENERIC_COLUMNS and c != "gear"]
+    return fmt, selected, conversions
+
+
+def _conversion(src: str, column: str, file_column: str, stated: str | None) -> units.Conversion:
+    """The unit of one selected column: stated in --columns, else written in the header, else SI assumed."""
+    name = _trim(file_column)
+    header = units.split_header_unit(name)[1]
+    where = f"{src}: column {_label(column, file_column)}"
+    if stated is not None:
+        text, how = stated, "--columns"
+    elif header is not None:
+        text, how = header, "header"
+    else:
+        text, how = units.last_word_unit(name, column), "header"
+    unit = units.resolve(column, text, where)
+    quantity = units.QUANTITIES.get(column)
+    if quantity is None:
+        return units.Conversion(column, name, text or "", "", 1.0, how if text else "assumed")
+    si = units.SI_NAME[quantity]
+    if unit is None:
+        return units.Conversion(column, name, si, si, 1.0, "assumed")
+    return units.Conversion(column, name, text or unit.name, si, unit.factor, how)
 
 
 def _require(src: str, fmt: str, selected: dict[str, int], colmap: dict[str, str], names: list[str]) -> None:
@@ -502,7 +617,7 @@ def _check_speed(values: dict[str, np.ndarray], rows: _Rows, notes: list[str]) -
     if fast.any():
         raise DataError(
             f"{rows.source}: column 'vel': speed above {MAX_SPEED_MPS:g} m/s in {rows.lines(fast)}, "
-            f"max {vel.max():.4g}: looks like km/h, convert to m/s (divide by 3.6)"
+            f"max {vel.max():.4g}: looks like km/h; state the unit with --columns vel=<file column>:kmh"
         )
     reverse = vel < -NEGATIVE_SPEED_NOISE
     if reverse.any():
@@ -585,10 +700,15 @@ def _check_time(
     values: dict[str, np.ndarray],
     segment: np.ndarray,
     rows: _Rows,
-    resample: bool,
     notes: list[str],
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Time must increase strictly at 20 Hz without gaps, or is resampled onto that grid (`resample`)."""
+    """Bring a timed file onto the 20 Hz grid (docs/data.md, "Rates").
+
+    Time must increase strictly. The median step gives the file's rate, which must lie in 5-200 Hz. A step
+    longer than SEGMENT_GAP_FACTOR median steps starts a new segment; shorter gaps and jitter are
+    interpolated. A 20 Hz file with regular steps is used as is; any other is resampled with an
+    anti-aliasing filter (`resample.py`), separately in each segment.
+    """
     if "time" not in values or values["time"].size < 2:
         return values, segment
     t = values["time"]
@@ -599,52 +719,58 @@ def _check_time(
             f"{rows.source}: column 'time': not strictly increasing (duplicate or unsorted time) in "
             f"{rows.lines(backwards)}; sort the file and remove duplicate rows"
         )
+    if t[0] > EPOCH_S:
+        notes.append(f"{rows.source}: column 'time': absolute time (starts at {t[0]:.6g} s, epoch seconds); "
+                     "the time origin is dropped")
     inner = segment[1:] == segment[:-1]
     if not inner.any():
         return values, segment
     median = float(np.median(step[inner]))
-    rate = 1.0 / median
-    off_rate = abs(rate / SAMPLE_RATE_HZ - 1.0) > RATE_TOLERANCE
-    gaps = np.concatenate([[False], inner & (step > GAP_FACTOR * DT)])
-    if not off_rate and not gaps.any():
+    _check_rate(median, step, inner, rows)
+    cut = np.concatenate([[False], inner & (step > SEGMENT_GAP_FACTOR * median)])
+    if cut.any():
+        notes.append(
+            f"{rows.source}: column 'time': gap(s) longer than {SEGMENT_GAP_FACTOR:g} sample steps "
+            f"({SEGMENT_GAP_FACTOR * median:.4g} s) in {rows.lines(cut)} (the rows after each gap), longest "
+            f"{step[cut[1:]].max():.4g} s; each starts a new segment"
+        )
+        segment = segment + np.cumsum(cut)
+        inner = segment[1:] == segment[:-1]
+    on_rate = abs(median / DT - 1.0) <= RATE_TOLERANCE
+    regular = bool(np.all(np.abs(step[inner] / DT - 1.0) <= JITTER_TOLERANCE))
+    if on_rate and regular:
         return values, segment
-    if not resample:
-        _raise_time(step, inner, gaps, median, off_rate, rows)
+    bridged = inner & (step > GAP_FACTOR * median)
     out, out_segment = _resample(values, segment)
-    bridged = ""
-    if gaps.any() and not off_rate:
-        bridged = f", bridged {int(gaps.sum())} gap(s) up to {step[gaps[1:]].max():.4g} s"
+    what = "resampled (anti-aliased polyphase FIR)" if not on_rate else "interpolated"
+    extra = f", bridged {int(bridged.sum())} short gap(s) up to {step[bridged].max():.4g} s" if bridged.any() else ""
+    jitter = float(np.max(np.abs(step[inner] / median - 1.0))) if inner.any() else 0.0
     notes.append(
-        f"{rows.source}: column 'time': resampled {t.size} rows at {rate:.4g} Hz (median) linearly onto the "
-        f"{SAMPLE_RATE_HZ:g} Hz grid -> {out_segment.size} rows{bridged}"
+        f"{rows.source}: column 'time': {what} {t.size} rows at {1.0 / median:.4g} Hz (median step {median:.4g} s, "
+        f"steps within +-{jitter:.0%}) onto the {SAMPLE_RATE_HZ:g} Hz grid -> {out_segment.size} rows{extra}"
     )
     return out, out_segment
 
 
-def _raise_time(
-    step: np.ndarray, inner: np.ndarray, gaps: np.ndarray, median: float, off_rate: bool, rows: _Rows
-) -> None:
-    src = rows.source
-    if off_rate:
-        if abs(median / (1000.0 * DT) - 1.0) <= RATE_TOLERANCE:
-            raise DataError(
-                f"{src}: column 'time': median step {median:.4g} looks like milliseconds; convert time to s"
-            )
-        off = np.concatenate([[False], inner & (np.abs(step / DT - 1.0) > RATE_TOLERANCE)])
-        raise DataError(
-            f"{src}: column 'time': sample rate {1.0 / median:.4g} Hz (median step {median:.4g} s) is off "
-            f"{SAMPLE_RATE_HZ:g} Hz by more than {RATE_TOLERANCE:.0%}, off-grid steps in {rows.lines(off)}; "
-            f"pass --resample (resample=True) to resample onto the {SAMPLE_RATE_HZ:g} Hz grid"
-        )
+def _check_rate(median: float, step: np.ndarray, inner: np.ndarray, rows: _Rows) -> None:
+    rate = 1.0 / median
+    if MIN_RATE_HZ * (1.0 - RATE_TOLERANCE) <= rate <= MAX_RATE_HZ * (1.0 + RATE_TOLERANCE):
+        return
+    hint = ""
+    for unit, factor in (("ms", 1e-3), ("us", 1e-6), ("ns", 1e-9)):
+        if MIN_RATE_HZ <= 1.0 / (median * factor) <= MAX_RATE_HZ:
+            hint = (f"; median step {median:.4g} looks like {'milliseconds' if unit == 'ms' else unit}: state the unit "
+                    f"with --columns time=<file column>:{unit}")
+            break
+    off = np.concatenate([[False], inner & ((step > 1.0 / MIN_RATE_HZ) | (step < 1.0 / MAX_RATE_HZ))])
     raise DataError(
-        f"{src}: column 'time': gap(s) longer than {GAP_FACTOR:g} dt = {GAP_FACTOR * DT:.4g} s in "
-        f"{rows.lines(gaps)} (the rows after each gap), longest {step[gaps[1:]].max():.4g} s; "
-        f"pass --resample (resample=True) to interpolate onto the {SAMPLE_RATE_HZ:g} Hz grid, or split the file"
+        f"{rows.source}: column 'time': sample rate {rate:.4g} Hz (median step {median:.4g} s) is outside the "
+        f"accepted {MIN_RATE_HZ:g}-{MAX_RATE_HZ:g} Hz, steps in {rows.lines(off)}{hint}"
     )
 
 
 def _resample(values: dict[str, np.ndarray], segment: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Linear interpolation onto t0 + k*DT per segment; gear (and segment) take the previous sample."""
+    """Each segment onto t0 + k*DT (`resample.resample_segment`); brake and speed stay >= 0."""
     t = values["time"]
     starts = np.flatnonzero(np.concatenate([[True], segment[1:] != segment[:-1]]))
     ends = np.concatenate([starts[1:], [t.size]])
@@ -652,17 +778,21 @@ def _resample(values: dict[str, np.ndarray], segment: np.ndarray) -> tuple[dict[
     segs: list[np.ndarray] = []
     for a, b in zip(starts, ends):
         ts = t[a:b]
-        grid = ts[0] + DT * np.arange(int(np.floor((ts[-1] - ts[0]) / DT + 1e-9)) + 1)
-        previous = np.searchsorted(ts, grid + 1e-9 * DT, side="right") - 1
-        for k, v in values.items():
-            parts[k].append(v[a:b][previous] if k == "gear" else np.interp(grid, ts, v[a:b]))
-        segs.append(np.full(grid.size, segment[a], dtype=np.int64))
-    return {k: np.concatenate(v) for k, v in parts.items()}, np.concatenate(segs)
+        n, out = resample_segment(ts, {k: v[a:b] for k, v in values.items() if k != "time"}, DT)
+        out["time"] = ts[0] + DT * np.arange(n)
+        for k in values:
+            parts[k].append(out[k])
+        segs.append(np.full(n, segment[a], dtype=np.int64))
+    res = {k: np.concatenate(v) for k, v in parts.items()}
+    for name in ("vel", "brk"):  # the filter's ringing must not create reverse speed or negative braking
+        if name in res:
+            res[name] = np.maximum(res[name], 0.0)
+    return res, np.concatenate(segs)
 
 
 def _build_frame(values: dict[str, np.ndarray], segment: np.ndarray) -> pd.DataFrame:
     """The output columns in contract order; time is added by `_concat`."""
-    order = [c for c in ("vel", "trq", "brk", "gear", "acc", "alt", *ALT_WINDOW_COLUMNS) if c in values]
+    order = [c for c in ("vel", "trq", "brk", "gear", "acc", "alt", "rpm", *ALT_WINDOW_COLUMNS) if c in values]
     order += [c for c in values if c.startswith(TRUTH_PREFIX)]
     data: dict[str, np.ndarray] = {c: values[c].astype(np.float64) for c in order}
     if "gear" in data:

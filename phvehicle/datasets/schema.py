@@ -7,6 +7,7 @@ a fixed rate (20 Hz by default). This module knows columns and units and nothing
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,15 +22,24 @@ MAX_GEAR = 12
 N_ALT_WINDOW = 21  # alt1..alt21 of the benchmark format, alt11 = 0 is the current point
 ALT_WINDOW_COLUMNS = tuple(f"alt{i}" for i in range(1, N_ALT_WINDOW + 1))
 
+MIN_RATE_HZ, MAX_RATE_HZ = 5.0, 200.0  # logs at these rates are resampled onto the model grid
 # Generic CSV contract: canonical name -> (unit, required, may be declared absent with `name=none`).
+# An optional column the file lacks is absent: its channel follows the data (docs/data.md).
 GENERIC_COLUMNS: dict[str, tuple[str, bool, bool]] = {
     "time": ("s", False, True),
     "vel": ("m/s", True, False),
     "trq": ("driveline command, any unit", True, False),
-    "brk": ("brake command, >= 0", True, True),
-    "gear": ("integer, 0 = neutral", True, True),
-    "alt": ("m", True, True),
+    "brk": ("brake command, >= 0", False, True),
+    "gear": ("integer, 0 = neutral", False, True),
+    "alt": ("m", False, True),
     "acc": ("m/s^2", True, False),
+    "rpm": ("engine speed, any unit", False, True),
+}
+# What an absent optional column means for the model (the note the loader adds).
+ABSENT_MEANING = {
+    "brk": "no brake column: the brake channel is off",
+    "gear": "no gear column: one drive kernel (single speed)",
+    "alt": "no altitude column: a flat road is assumed (no grade force)",
 }
 BENCHMARK_COLUMNS: tuple[str, ...] = ("vel", "trq", "brk", "gear", *ALT_WINDOW_COLUMNS, "acc")
 TRUTH_PREFIX = "true_"
@@ -57,6 +67,19 @@ def first_rows(mask: np.ndarray, limit: int = 5, offset: int = 2) -> str:
     return f"{idx.size} row(s), first at line(s) {shown}{more}"
 
 
+@dataclass(frozen=True)
+class Trip:
+    """One file of a drive: samples start..stop-1 (a trip has one or more segments)."""
+
+    source: str
+    start: int
+    stop: int
+
+    @property
+    def name(self) -> str:
+        return Path(self.source).name
+
+
 @dataclass
 class Drive:
     """A validated drive log on a uniform time grid.
@@ -68,6 +91,9 @@ class Drive:
     `absent` lists the contract columns the user declared missing (`--columns brk=none`).
     `official_split` is the index of the first validation sample when the source defines the
     official train/validation split itself (the benchmark folder), otherwise None.
+    `present` lists the channels the data holds (absent optional columns switch their channel off),
+    `trips` the files (per-trip bias, `--split files:N`), `conversions` how each column's unit was read,
+    `gear_source` whether gears were logged or derived from an engine-speed column.
     """
 
     frame: pd.DataFrame
@@ -79,9 +105,39 @@ class Drive:
     truth: dict[str, Any] | None = None
     notes: list[str] = field(default_factory=list)
 
+    conversions: list[Any] = field(default_factory=list)  # units.Conversion of every file column read
+    trips: list["Trip"] = field(default_factory=list)  # the files in order; empty = one trip, the whole drive
+    gear_source: str | None = None  # "column", "rpm" (derived, see gears.py) or None (no gear)
+    gear_ratios: dict[int, float] = field(default_factory=dict)  # derived gears: rpm per m/s of each gear
+
     @property
     def n(self) -> int:
         return len(self.frame)
+
+    @property
+    def present(self) -> frozenset[str]:
+        """The contract columns this drive holds ('alt1..alt21' stands for the benchmark's altitude window)."""
+        have = {c for c in GENERIC_COLUMNS if c != "time" and self.has(c)}
+        if self.has_alt_window:
+            have.add("alt1..alt21")
+        return frozenset(have)
+
+    def gears(self) -> tuple[int, ...]:
+        """The engaged gears (> 0) that occur in the data; () without a gear column."""
+        if not self.has("gear"):
+            return ()
+        return tuple(sorted(int(g) for g in np.unique(self.frame["gear"].to_numpy()) if g > 0))
+
+    def trip_index(self) -> np.ndarray:
+        """Per sample: the index of the trip (file) it belongs to."""
+        out = np.zeros(self.n, dtype=np.int64)
+        for i, trip in enumerate(self.trips):
+            out[trip.start:trip.stop] = i
+        return out
+
+    def trip_list(self) -> list["Trip"]:
+        """The trips, or the whole drive as one trip when none were recorded."""
+        return self.trips or [Trip(self.source, 0, self.n)]
 
     def has(self, column: str) -> bool:
         """True when the column exists and was not declared absent."""

@@ -1,0 +1,93 @@
+"""Gears derived from an engine-speed column: clusters of the ratio rpm / v (docs/data.md, "Derived gears").
+
+In an engaged gear with a closed clutch, engine speed is proportional to road speed,
+rpm = v x 60 i_G / (2 pi r), so the ratio rpm / v takes one value per gear (whatever the unit of rpm).
+The ratios of the moving samples are histogrammed on a logarithmic axis; each well-populated peak is a
+gear, numbered 1, 2, ... from the largest ratio (the lowest gear that occurs; a log that never uses
+first gear numbers its lowest gear 1, which only names a drive kernel). Every sample is then assigned:
+
+- the gear whose ratio lies within `MATCH_TOLERANCE` of its own;
+- gear 1 when its ratio lies above first gear's at launch speed while the car accelerates (the clutch
+  slips: the engine turns faster than the wheels allow in first gear, and drives the car); a decelerating
+  car with the engine faster than that is coasting to a stop in neutral (idle speed);
+- 0 (neutral, clutch open or a shift in progress) otherwise, and at standstill.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .schema import DataError, Drive
+
+MIN_SPEED_MPS = 2.0  # slower samples do not shape the ratio histogram (clutch slip at launch)
+LAUNCH_SPEED_MPS = 8.0  # below this a ratio above first gear's is a slipping clutch in first gear
+BIN_LOG = 0.005  # histogram bin on ln(rpm / v): 0.5 %
+SMOOTH_BINS = 2.0  # Gaussian smoothing of the histogram, in bins (1 % of ratio)
+MIN_SHARE = 0.01  # a peak holds at least this share of the clustered samples
+MIN_SEPARATION_LOG = 0.08  # two gears differ by at least 8 % in ratio (real gearboxes: 15-60 %)
+MATCH_TOLERANCE = 0.05  # |ln(ratio / gear ratio)| accepted for a sample to be in that gear (5 %)
+MIN_CLUSTER_SAMPLES = 200  # fewer moving samples: too little to cluster
+
+
+def gear_ratios(ratio: np.ndarray) -> np.ndarray:
+    """The cluster centres of rpm / v (descending: gear 1 first) from the moving samples' ratios."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.signal import find_peaks
+
+    x = np.log(ratio)
+    lo, hi = float(np.min(x)), float(np.max(x))
+    nbins = max(int(np.ceil((hi - lo) / BIN_LOG)) + 1, 3)
+    counts = np.bincount(((x - lo) / BIN_LOG).astype(np.int64), minlength=nbins).astype(np.float64)
+    dens = gaussian_filter1d(counts, SMOOTH_BINS, mode="constant")
+    window = int(round(MATCH_TOLERANCE / BIN_LOG))
+    peaks, _ = find_peaks(dens, distance=max(int(MIN_SEPARATION_LOG / BIN_LOG), 1))
+    keep = []
+    for p in peaks:
+        mass = counts[max(p - window, 0): p + window + 1].sum()
+        if mass >= MIN_SHARE * x.size:
+            keep.append(p)
+    centres = []
+    for p in keep:  # refine each centre: the median of the samples within tolerance of the peak
+        near = np.abs(x - (lo + (p + 0.5) * BIN_LOG)) <= MATCH_TOLERANCE
+        centres.append(float(np.median(x[near])))
+    return np.exp(np.sort(np.asarray(centres))[::-1])
+
+
+def assign_gears(v: np.ndarray, rpm: np.ndarray, ratios: np.ndarray, acc: np.ndarray) -> np.ndarray:
+    """Per sample: the gear 1..len(ratios) whose ratio matches rpm / v, else 0 (see the module docstring)."""
+    gear = np.zeros(v.size, dtype=np.int64)
+    moving = (v > 0.5) & (rpm > 0)
+    if not ratios.size or not moving.any():
+        return gear
+    x = np.log(rpm[moving] / v[moving])
+    dist = np.abs(x[:, None] - np.log(ratios)[None, :])
+    best = np.argmin(dist, axis=1)
+    g = np.where(dist[np.arange(x.size), best] <= MATCH_TOLERANCE, best + 1, 0)
+    slipping = (x > np.log(ratios[0]) + MATCH_TOLERANCE) & (v[moving] < LAUNCH_SPEED_MPS) & (acc[moving] > 0.0)
+    g[slipping] = 1
+    gear[moving] = g
+    return gear
+
+
+def derive_gears(drive: Drive) -> None:
+    """Add a derived `gear` column to a drive that has `rpm` but no gear (in place, with a note)."""
+    v, rpm = drive.column("vel"), drive.column("rpm")
+    use = (v > MIN_SPEED_MPS) & (rpm > 0)
+    if int(use.sum()) < MIN_CLUSTER_SAMPLES:
+        raise DataError(f"{drive.source}: column 'rpm': only {int(use.sum())} samples with v > {MIN_SPEED_MPS:g} m/s "
+                        f"and rpm > 0, fewer than {MIN_CLUSTER_SAMPLES} needed to derive gears; declare rpm=none")
+    ratios = gear_ratios(rpm[use] / v[use])
+    gear = assign_gears(v, rpm, ratios, drive.column("acc"))
+    frame = drive.frame
+    position = frame.columns.get_loc("acc")
+    frame.insert(position, "gear", gear)
+    drive.absent = drive.absent - {"gear"}
+    drive.gear_source = "rpm"
+    drive.gear_ratios = {i + 1: float(r) for i, r in enumerate(ratios)}
+    moving = v > 1.0
+    matched = float(np.mean(gear[moving] > 0)) if moving.any() else 0.0
+    drive.notes.append(
+        f"{drive.source}: no gear column: {ratios.size} gear(s) derived from rpm / vel (ratios "
+        f"{', '.join(f'{r:.4g}' for r in ratios)} per m/s); {matched:.1%} of moving samples matched a gear, "
+        "the rest are neutral (shifts, open clutch)"
+    )
