@@ -52,6 +52,15 @@ def _data_options(p: argparse.ArgumentParser) -> None:
                    help="accepted for compatibility: logs at 5-200 Hz are always resampled (anti-aliased) onto 20 Hz")
 
 
+def _protocol_options(p: argparse.ArgumentParser) -> None:
+    from phvehicle.datasets.splits import SPLIT_HELP
+
+    p.add_argument("--split", metavar="RULE", default="auto", help=f"training/validation split: {SPLIT_HELP}")
+    p.add_argument("--acc-frame", choices=["auto", "kinematic", "specific"], default="auto", help=(
+        "gravity in the acceleration channel: kinematic (compensated, the paper), specific (a raw accelerometer: "
+        "a = dv/dt + g h'), auto (default: estimated from the data, see docs/data.md); needs an altitude column"))
+
+
 def _training_options(p: argparse.ArgumentParser) -> None:
     """The protocol options `fit` and `fleet` share (TrainConfig fields)."""
     from phvehicle.training.config import STAGE1_SOLVERS, TrainConfig
@@ -72,7 +81,8 @@ def _train_config(args: argparse.Namespace) -> Any:
     from phvehicle.training.config import TrainConfig
 
     return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
-                       bootstrap_block_m=1000.0 * args.block_km)
+                       bootstrap_block_m=1000.0 * args.block_km, split=getattr(args, "split", "auto"),
+                       acc_frame=getattr(args, "acc_frame", "auto"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--model", type=Path, help="model TOML (for its grade smoothing length)")
     _data_options(p)
+    _protocol_options(p)
 
     p = sub.add_parser("model", help="show the model a spec declares", description="Model description commands.")
     msub = p.add_subparsers(dest="model_command", metavar="ACTION", required=True)
@@ -118,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     _data_options(p)
+    _protocol_options(p)
 
     p = sub.add_parser("fleet", help="identify many vehicles (one Dask task each) with payload per trip",
                        description="Identify every vehicle of a manifest or folder on Dask distributed: a "
@@ -219,7 +231,7 @@ def _simulate_fleet(args: argparse.Namespace, out: Path, t0: float) -> int:
     return 0
 
 
-def inspect_summary(drive: Any, smoothing_m: float) -> dict[str, Any]:
+def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_frame: str = "auto") -> dict[str, Any]:
     """The `inspect --json` object."""
     import numpy as np
 
@@ -231,7 +243,7 @@ def inspect_summary(drive: Any, smoothing_m: float) -> dict[str, Any]:
 
         raise DataError(f"{drive.source}: column 'vel': the vehicle never moves (speed 0 in all {drive.n} rows); "
                         "there is no distance to split and no dynamics to identify")
-    prep = prepare(drive, smoothing_m, require_splits=False)
+    prep = prepare(drive, smoothing_m, require_splits=False, split=split, acc_frame=acc_frame)
     out: dict[str, Any] = {
         "source": drive.source,
         "format": drive.format,
@@ -260,7 +272,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from phvehicle.models.spec import load_spec
 
     spec = load_spec(args.model)
-    info = inspect_summary(_load(args), spec.grade.smoothing_m)
+    from phvehicle.datasets.splits import parse_split
+
+    parse_split(args.split)  # a bad rule fails before the data is read
+    info = inspect_summary(_load(args), spec.grade.smoothing_m, args.split, args.acc_frame)
     if args.json:
         _print_json(info)
         return 0
@@ -274,10 +289,16 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     if len(info["trips"]) > 1:
         for trip in info["trips"]:
             print(f"  trip {Path(trip['file']).name}: {trip['samples']} samples, {trip['segments']} segment(s)")
-    print(f"  official training ends at {info['train_end_km']:.3f} km (fit to {info['fit_end_km']:.3f} km)")
+    print(f"  split {info['split']}: training ends at {info['train_end_km']:.3f} km (fit to {info['fit_end_km']:.3f} km)")
+    if "acc_frame" in info:
+        from phvehicle.datasets.accframe import AccFrame
+
+        print(f"  accelerometer frame: {AccFrame(**info['acc_frame']).describe()}")
     print(f"  bias b* = {info['bias_b_star']:.5f} m/s^2; integrated speed RMSE raw {info['vel_rmse_raw']:.3f} m/s "
           f"(drift {info['vel_drift_raw']:.3f}), corrected {info['vel_rmse_corrected']:.3f} m/s "
-          f"(drift {info['vel_drift_corrected']:.3f})")
+          f"(drift {info['vel_drift_corrected']:.3f}), integrated within each segment")
+    for trip in info["bias_per_trip"] if len(info["bias_per_trip"]) > 1 else []:
+        print(f"  b* {trip['trip']}: {trip['b_star']:+.5f} m/s^2 ({trip['basis']}, {trip['samples']} samples)")
     print(f"  1.25 s window inconsistency {info['window_inconsistency_mps2']:.4f} m/s^2")
     if "grade_rmse_vs_truth" in info:
         print(f"  grade RMSE vs truth {info['grade_rmse_vs_truth']:.5f}; true bias {info.get('bias_true')}")

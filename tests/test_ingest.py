@@ -250,3 +250,154 @@ def test_real_logs_load_with_units_and_rates() -> None:
     iac = load_drive(REAL / "iac_av21" / "Putnam_park2023_run4_2.csv", parse_column_map(
         "time=time(s),vel=vx(m/s),trq=throttle_ped_cmd(%),brk=brake_ped_cmd(kPa),acc=ax(m/s^2)"))
     assert iac.n == pytest.approx(11_900 * 20 / 25, abs=2) and iac.present == {"vel", "trq", "brk", "acc"}
+
+
+# --------------------------------------------------------------------------------------------------
+# Accelerometer frame, bias per trip, splits
+
+
+@pytest.fixture(scope="module")
+def sim30():
+    from phvehicle.datasets.simulator import simulate
+
+    return simulate(3, 30.0)
+
+
+def sim_drive(sim, kappa: float = 0.0, trips: int = 1, biases: tuple[float, ...] = ()):
+    """The simulated drive as a Drive, its accelerometer sensing kappa x g sin(theta) (truth: true_grade), cut into
+    `trips` files with their own extra bias."""
+    from phvehicle.datasets.schema import Drive, Trip
+
+    f = sim.frame.copy()
+    f["acc"] = f["acc"] + kappa * 9.81 * f["true_grade"]
+    bounds = np.linspace(0, len(f), trips + 1).astype(int)
+    f["segment"] = np.repeat(np.arange(trips), np.diff(bounds))
+    for i, b in enumerate(biases):
+        f.loc[bounds[i]:bounds[i + 1] - 1, "acc"] += b
+    return Drive(frame=f, source="sim", format="generic",
+                 trips=[Trip(f"trip{i}.csv", int(a), int(b)) for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))])
+
+
+@pytest.mark.parametrize("kappa, decision", [(0.0, "kinematic"), (0.5, "partial"), (1.0, "specific")])
+def test_accelerometer_frame_is_detected_and_removed(sim30, kappa: float, decision: str) -> None:
+    """A kinematic, half-compensated and raw accelerometer on the same simulated drive: kappa within 2 s.e.
+    (and 0.03) of the truth, the decision, and a target whose error against the true dv/dt is the sensor noise."""
+    from phvehicle.datasets.preprocessing import prepare
+
+    prep = prepare(sim_drive(sim30, kappa))
+    frame = prep.acc_frame
+    assert frame.decision == decision
+    assert abs(frame.kappa_hat - kappa) < max(2 * frame.kappa_se, 0.03), frame
+    true_acc = sim30.frame["true_acc"].to_numpy()
+    noise = sim30.truth["accel_noise_std_mps2"]
+    err = prep.acc_bar - true_acc
+    assert abs(err.mean()) < 0.005 and np.sqrt(np.mean(err ** 2)) < 1.1 * noise  # bias and gravity removed
+    if kappa:  # stating the wrong frame leaves gravity in the target: much worse
+        wrong = prepare(sim_drive(sim30, kappa), acc_frame="kinematic")
+        assert wrong.acc_frame.decision == "kinematic"
+        wrong_err = wrong.acc_bar - true_acc
+        assert np.sqrt(np.mean(wrong_err ** 2)) > 1.5 * np.sqrt(np.mean(err ** 2))
+    forced = prepare(sim_drive(sim30, kappa), acc_frame="specific")
+    assert forced.acc_frame.kappa == 1.0
+
+
+def test_bias_per_trip_never_integrates_across_files(sim30) -> None:
+    """Three trips with their own offset: each b* is found (eq. 35 within the trip); one b* for all is not."""
+    from phvehicle.datasets.preprocessing import estimate_bias, prepare
+
+    extra = (0.03, -0.02, 0.05)
+    drive = sim_drive(sim30, trips=3, biases=extra)
+    prep = prepare(drive, split="files:1")
+    true = sim30.truth["accel_bias_mps2"]
+    got = [t.b_star for t in prep.trip_bias]
+    np.testing.assert_allclose(got, np.asarray(extra) + true, atol=0.004)
+    assert [t.basis for t in prep.trip_bias] == ["training", "training", "whole trip"]
+    one = estimate_bias(drive.column("acc"), drive.column("vel"), drive.dt, prep.splits.train)
+    assert np.max(np.abs(np.asarray(got[:2]) - one)) > 0.02  # a single b* cannot serve both training trips
+
+
+@pytest.mark.parametrize("rule, train_km", [("paper", None), ("fraction:0.5", 0.5), ("files:1", None)])
+def test_split_rules(sim30, rule: str, train_km) -> None:
+    from phvehicle.datasets.splits import distance_splits
+
+    drive = sim_drive(sim30, trips=3)
+    s = np.concatenate(([0.0], np.cumsum(drive.column("vel")[:-1] * drive.dt)))
+    sp = distance_splits(s, None, rule, drive.trips, "sim")
+    total = s[-1] / 1000
+    if rule == "paper":
+        assert sp.train_end_km == pytest.approx(total * 36.0 / 55.7)
+    elif rule.startswith("fraction"):
+        assert sp.train_end_km == pytest.approx(0.5 * total)
+    else:
+        assert sp.val.sum() == drive.trips[2].stop - drive.trips[2].start and not sp.val[: drive.trips[2].start].any()
+    assert sp.fit_end_km == pytest.approx(sp.train_end_km * 30 / 36)
+    assert not (sp.fit & sp.monitor).any() and ((sp.fit | sp.monitor) == sp.train).all()
+
+
+def test_auto_split_keeps_the_paper_proportion_beyond_55_7_km() -> None:
+    from phvehicle.datasets.splits import distance_splits
+
+    s = np.linspace(0, 150_000.0, 10_001)
+    assert distance_splits(s, None, "paper").train_end_km == 36.0  # 24 % trains: the issue's folder
+    auto = distance_splits(s, None, "auto")
+    assert auto.train_end_km == pytest.approx(150 * 36.0 / 55.7) and auto.rule.startswith("auto: fraction")
+    short = np.linspace(0, 40_000.0, 1001)
+    assert distance_splits(short, None, "auto").train_end_km == distance_splits(short, None, "paper").train_end_km
+
+
+@pytest.mark.parametrize("text, pattern", [("files:0", "integer >= 1"), ("fraction:1.5", "between 0 and 1"),
+                                           ("distance", "unknown split")])
+def test_bad_split_rules(text: str, pattern: str) -> None:
+    from phvehicle.datasets.splits import parse_split
+
+    with pytest.raises(DataError, match=pattern):
+        parse_split(text)
+
+
+# --------------------------------------------------------------------------------------------------
+# the command line: one-line errors, exit 2, nothing written
+
+
+def cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    from phvehicle.cli import main
+
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def two_files(tmp_path: Path) -> Path:
+    folder = tmp_path / "trips"
+    folder.mkdir()
+    for i in range(2):
+        drive_frame(n=3000, seed=i).to_csv(folder / f"t{i}.csv", index=False)  # 1.5 km each
+    return folder
+
+
+@pytest.mark.parametrize("args, pattern", [
+    (["--split", "files:2"], r"trips: --split files:2 holds out 2 file\(s\), but the drive has only 2 file\(s\) "
+                             r"\(t0.csv, t1.csv\)"),
+    (["--columns", "vel=vel:furlong"], r"unknown unit 'furlong' for vel \(speed\); known units: m/s, km/h"),
+    (["--columns", "alt=none", "--acc-frame", "specific"], r"trips: --acc-frame specific needs an altitude column"),
+])
+def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path: Path, capsys, args: list[str], pattern: str) -> None:
+    folder = two_files(tmp_path)
+    for command in (["inspect", folder], ["fit", folder, "--out", tmp_path / "run", "--quiet", "--no-blackbox"]):
+        rc, out, err = cli([*command, *args], capsys)
+        assert rc == 2 and re.search(pattern, err) and err.count("\n") == 1, err
+        assert not (tmp_path / "run").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trips"]
+
+
+def test_inspect_reports_conversions_trips_bias_and_frame(tmp_path: Path, capsys) -> None:
+    folder = two_files(tmp_path)
+    for f in folder.iterdir():
+        df = pd.read_csv(f)
+        df["vel"] /= KMH
+        df.rename(columns={"vel": "Speed [km/h]"}).to_csv(f, index=False)
+    rc, out, err = cli(["inspect", folder, "--columns", "vel=Speed", "--split", "files:1"], capsys)
+    assert rc == 0, err
+    assert "unit: vel <- 'Speed [km/h]' [km/h, header]: x 0.277778 -> m/s" in out
+    assert re.search(r"b\* t0.csv: [+-]\d\.\d{5} m/s\^2 \(training, \d+ samples\)", out)
+    assert re.search(r"b\* t1.csv: [+-]\d\.\d{5} m/s\^2 \(whole trip, 3000 samples\)", out)
+    assert "split files:1" in out and "accelerometer frame: " in out

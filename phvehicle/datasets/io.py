@@ -327,8 +327,10 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     notes: list[str] = []
     values, segment = _handle_invalid(values, rows, opts.drop_invalid, notes)
     _check_values(values, rows, notes)
-    values, segment = _check_time(values, segment, rows, notes)
+    segment, regrid = _check_time(values, segment, rows, notes)
     _check_units(values, segment, rows)
+    if regrid:
+        values, segment = _regrid(values, segment, rows, notes)
     if fmt == "generic" and "time" not in values:
         notes.append(f"{src}: no time column, 20 Hz assumed")
     frame = _build_frame(values, segment)
@@ -668,16 +670,20 @@ def _check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: _Rows
     dv/dt against acc near 3.6 means vel is in km/h, near 9.81 that acc is in g (a correlation above
     0.9 is required, so noisy or unrelated signals are left alone).
     """
-    v, a, n = values["vel"], values["acc"], UNIT_WINDOW
+    v, a = values["vel"], values["acc"]
+    t = values["time"] if "time" in values and v.size > 1 else np.arange(v.size) * DT
+    step = np.diff(t, append=t[-1] + DT) if v.size else np.zeros(0)
+    n = max(int(round(UNIT_WINDOW * DT / float(np.median(step)))), 1) if v.size else UNIT_WINDOW
     if v.size <= n + UNIT_MIN_WINDOWS or segment.size != v.size:
         return
     k = np.arange(v.size - n)
     ok = (segment[k] == segment[k + n]) & (v[k] > 1.0) & (v[k + n] > 1.0)
     if int(ok.sum()) < UNIT_MIN_WINDOWS:
         return
-    csum = np.concatenate(([0.0], np.cumsum(a)))
-    x = ((csum[k + n] - csum[k]) / n)[ok]
-    y = ((v[k + n] - v[k]) / (n * DT))[ok]
+    csum = np.concatenate(([0.0], np.cumsum(a * step)))  # the left Riemann integral of acc, in the file's time
+    span = t[k + n] - t[k]
+    x = ((csum[k + n] - csum[k]) / span)[ok]
+    y = ((v[k + n] - v[k]) / span)[ok]
     x, y = x - x.mean(), y - y.mean()
     sxx, syy = float(x @ x), float(y @ y)
     if not (sxx > 0.0 and syy > 0.0):
@@ -696,21 +702,16 @@ def _check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: _Rows
             )
 
 
-def _check_time(
-    values: dict[str, np.ndarray],
-    segment: np.ndarray,
-    rows: _Rows,
-    notes: list[str],
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Bring a timed file onto the 20 Hz grid (docs/data.md, "Rates").
+def _check_time(values: dict[str, np.ndarray], segment: np.ndarray, rows: _Rows,
+                notes: list[str]) -> tuple[np.ndarray, bool]:
+    """Check a timed file's clock (docs/data.md, "Rates"); return its segments and whether it needs `_regrid`.
 
     Time must increase strictly. The median step gives the file's rate, which must lie in 5-200 Hz. A step
-    longer than SEGMENT_GAP_FACTOR median steps starts a new segment; shorter gaps and jitter are
-    interpolated. A 20 Hz file with regular steps is used as is; any other is resampled with an
-    anti-aliasing filter (`resample.py`), separately in each segment.
+    longer than SEGMENT_GAP_FACTOR median steps starts a new segment. A 20 Hz file with regular steps is
+    used as is; any other is brought onto the grid.
     """
     if "time" not in values or values["time"].size < 2:
-        return values, segment
+        return segment, False
     t = values["time"]
     step = np.diff(t)
     backwards = np.concatenate([[False], step <= 0])
@@ -724,7 +725,7 @@ def _check_time(
                      "the time origin is dropped")
     inner = segment[1:] == segment[:-1]
     if not inner.any():
-        return values, segment
+        return segment, False
     median = float(np.median(step[inner]))
     _check_rate(median, step, inner, rows)
     cut = np.concatenate([[False], inner & (step > SEGMENT_GAP_FACTOR * median)])
@@ -738,8 +739,17 @@ def _check_time(
         inner = segment[1:] == segment[:-1]
     on_rate = abs(median / DT - 1.0) <= RATE_TOLERANCE
     regular = bool(np.all(np.abs(step[inner] / DT - 1.0) <= JITTER_TOLERANCE))
-    if on_rate and regular:
-        return values, segment
+    return segment, not (on_rate and regular)
+
+
+def _regrid(values: dict[str, np.ndarray], segment: np.ndarray, rows: _Rows,
+            notes: list[str]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Resample every segment onto the 20 Hz grid (anti-aliased when the rate differs), with a note."""
+    t = values["time"]
+    step = np.diff(t)
+    inner = segment[1:] == segment[:-1]
+    median = float(np.median(step[inner])) if inner.any() else DT
+    on_rate = abs(median / DT - 1.0) <= RATE_TOLERANCE
     bridged = inner & (step > GAP_FACTOR * median)
     out, out_segment = _resample(values, segment)
     what = "resampled (anti-aliased polyphase FIR)" if not on_rate else "interpolated"

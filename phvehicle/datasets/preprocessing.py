@@ -1,5 +1,6 @@
-"""The paper's preprocessing: road coordinate (eq. 32), distance splits, target bias b* (eq. 34-35),
-grade h'(s) (Remark 2, eq. 33), window consistency (section 3.1) and training-only normalisation.
+"""The paper's preprocessing: road coordinate (eq. 32), splits (`splits.py`), the accelerometer frame
+(`accframe.py`, eq. 34a), target bias b* per trip (eq. 34-35), grade h'(s) (Remark 2, eq. 33), window
+consistency (section 3.1) and training-only normalisation.
 """
 
 from __future__ import annotations
@@ -9,31 +10,34 @@ from typing import Any
 
 import numpy as np
 
+from phvehicle.datasets.accframe import G, AccFrame, decide, estimate_kappa, no_altitude, window_residuals
 from phvehicle.datasets.schema import DataError, Drive
+from phvehicle.datasets.splits import (  # noqa: F401 (re-exported: the split constants and masks live there)
+    BENCHMARK_KM, FIT_KM, OFFICIAL_TRAIN_KM, SHORT_DRIVE_KM, SplitRule, Splits, distance_splits,
+)
 
-OFFICIAL_TRAIN_KM, FIT_KM, BENCHMARK_KM = 36.0, 30.0, 55.7
-SHORT_DRIVE_KM = 50.0  # below this the split points scale with the distance
 GRID_STEP_M = 2.0  # distance grid of the altitude profile
 MOVING_MPS = 0.5  # samples slower than this do not shape the altitude profile
 WINDOW_SAMPLES = 25
 
 
 @dataclass(frozen=True)
-class Splits:
-    """Boolean masks over samples: fit (0-30 km), monitor (30-36 km), train (0-36 km), validation."""
+class TripBias:
+    """b* of one trip (file): eq. (35) over its training samples, or over the whole trip when it has none."""
 
-    fit: np.ndarray
-    monitor: np.ndarray
-    train: np.ndarray
-    val: np.ndarray
-    fit_end_km: float
-    train_end_km: float
-    total_km: float
+    trip: str
+    b_star: float
+    basis: str  # "training" | "whole trip"
+    samples: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 @dataclass(frozen=True)
 class BiasReport:
-    """b* of eq. (35) and what integrating the raw / corrected acceleration does to velocity."""
+    """b* of eq. (35) (the training-weighted mean of the trips' b*) and what integrating the raw / corrected
+    acceleration, segment by segment, does to velocity."""
 
     b_star: float
     vel_rmse_raw: float
@@ -59,6 +63,8 @@ class Prepared:
     window_inconsistency: float  # RMS [m/s^2] over 1.25 s windows
     scales: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    trip_bias: list[TripBias] = field(default_factory=list)  # one per trip; empty when b* was given
+    acc_frame: AccFrame | None = None
 
     def series(self) -> dict[str, np.ndarray]:
         """The per-sample signals by graph input name (raw physical units; the graph normalises)."""
@@ -81,49 +87,73 @@ def road_coordinate(v: np.ndarray, dt: float) -> np.ndarray:
     return np.concatenate(([0.0], np.cumsum(np.asarray(v, dtype=np.float64)[:-1] * dt)))
 
 
-def distance_splits(s: np.ndarray, official_split: int | None = None) -> Splits:
-    """Split by road distance: official training is the first 36.0 km (scaled by distance/55.7 for
-    drives shorter than 50 km), validation the rest; fitting is 0-30 km of it, monitoring 30-36 km."""
-    total_km = float(s[-1]) / 1000.0
-    if official_split is not None:
-        train = np.arange(s.size) < official_split
-        train_end = float(s[official_split - 1]) / 1000.0 if official_split > 0 else 0.0
-    else:
-        train_end = OFFICIAL_TRAIN_KM if total_km >= SHORT_DRIVE_KM else total_km * OFFICIAL_TRAIN_KM / BENCHMARK_KM
-        train = s / 1000.0 < train_end
-    fit_end = train_end * FIT_KM / OFFICIAL_TRAIN_KM
-    fit = train & (s / 1000.0 < fit_end)
-    return Splits(fit, train & ~fit, train, ~train, fit_end, train_end, total_km)
-
-
 def integrate(a: np.ndarray, v0: float, dt: float) -> np.ndarray:
     """v0 + sum_{j<k} dt a_j, the left Riemann sum used by eq. (35)."""
     return v0 + np.concatenate(([0.0], np.cumsum(a[:-1]) * dt))
 
 
-def estimate_bias(a: np.ndarray, v: np.ndarray, dt: float, train: np.ndarray) -> float:
-    """Eq. (35): b* = argmin_b sum_{k in I_tr} [v_0 + sum_{j<k} dt (a_j - b) - v_k]^2 (closed form).
+def estimate_bias(a: np.ndarray, v: np.ndarray, dt: float, train: np.ndarray,
+                  segment: np.ndarray | None = None) -> float:
+    """Eq. (35): b* = argmin_b sum_{k in I_tr} [v_0 + sum_{j<k} dt (a_j - b) - v_k]^2 (closed form), with the
+    integration restarted at the start of every segment (never across a file boundary or a gap).
 
-    With r_k = v_0 + sum_{j<k} dt a_j - v_k and t_k = k dt the residual is r_k - b t_k, so
-    b* = sum r_k t_k / sum t_k^2 over the training indices.
+    With r_k = v_0 + sum_{j<k} dt a_j - v_k and t_k = k dt, both counted from the segment's first training
+    sample, the residual is r_k - b t_k, so b* = sum r_k t_k / sum t_k^2 over the training indices.
     """
-    idx = np.flatnonzero(train)
-    if idx.size < 2:
+    train = np.asarray(train, dtype=bool)
+    if int(train.sum()) < 2:
         raise DataError("the official training segment has fewer than 2 samples; the drive is too short")
-    start = idx[0]
-    a_tr, v_tr = a[start: idx[-1] + 1], v[start: idx[-1] + 1]
-    r = integrate(a_tr, v_tr[0], dt) - v_tr
-    t = np.arange(r.size) * dt
-    keep = train[start: idx[-1] + 1]
-    return float(np.sum(r[keep] * t[keep]) / np.sum(t[keep] ** 2))
+    segment = np.zeros(a.size, dtype=np.int64) if segment is None else np.asarray(segment)
+    num = den = 0.0
+    for seg in np.unique(segment[train]):
+        idx = np.flatnonzero(train & (segment == seg))
+        start, stop = idx[0], idx[-1] + 1
+        r = integrate(a[start:stop], v[start], dt) - v[start:stop]
+        t = np.arange(stop - start) * dt
+        keep = train[start:stop]
+        num += float(np.sum(r[keep] * t[keep]))
+        den += float(np.sum(t[keep] ** 2))
+    if not den > 0:
+        raise DataError("the official training segment has fewer than 2 samples in one piece; the drive is too short")
+    return num / den
 
 
-def bias_report(a: np.ndarray, v: np.ndarray, dt: float, b_star: float) -> BiasReport:
-    """Velocity RMSE and final drift of the integrated raw and corrected acceleration (whole record)."""
-    raw = integrate(a, v[0], dt) - v
-    cor = integrate(a - b_star, v[0], dt) - v
+def trip_biases(a: np.ndarray, drive: Drive, train: np.ndarray) -> tuple[list[TripBias], np.ndarray]:
+    """b* per trip (eq. 35 within its segments) and the per-sample b* they give."""
+    v, dt = drive.column("vel"), drive.dt
+    segment = drive.frame["segment"].to_numpy()
+    out, per_sample = [], np.zeros(a.size)
+    for trip in drive.trip_list():
+        inside = np.zeros(a.size, dtype=bool)
+        inside[trip.start:trip.stop] = True
+        mask, basis = train & inside, "training"
+        if int(mask.sum()) < 2 or not _one_piece_longer_than_one(mask, segment):
+            mask, basis = inside, "whole trip"
+        b = estimate_bias(a, v, dt, mask, segment)
+        out.append(TripBias(trip.name, b, basis, int(mask.sum())))
+        per_sample[trip.start:trip.stop] = b
+    return out, per_sample
+
+
+def _one_piece_longer_than_one(mask: np.ndarray, segment: np.ndarray) -> bool:
+    return any(int(np.sum(mask & (segment == s))) >= 2 for s in np.unique(segment[mask]))
+
+
+def bias_report(a: np.ndarray, v: np.ndarray, dt: float, b_star: float | np.ndarray, global_b: float | None = None,
+                segment: np.ndarray | None = None) -> BiasReport:
+    """Velocity RMSE and final drift of the raw and corrected acceleration integrated segment by segment."""
+    segment = np.zeros(a.size, dtype=np.int64) if segment is None else np.asarray(segment)
+    b = np.broadcast_to(np.asarray(b_star, dtype=np.float64), a.shape)
+    raw, cor = np.empty(a.size), np.empty(a.size)
+    starts = np.flatnonzero(np.concatenate([[True], segment[1:] != segment[:-1]]))
+    for start, stop in zip(starts, np.concatenate([starts[1:], [a.size]])):
+        raw[start:stop] = integrate(a[start:stop], v[start], dt) - v[start:stop]
+        cor[start:stop] = integrate(a[start:stop] - b[start:stop], v[start], dt) - v[start:stop]
     rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
-    return BiasReport(b_star, rms(raw), float(raw[-1]), rms(cor), float(cor[-1]))
+    last = np.concatenate([starts[1:] - 1, [a.size - 1]])
+    drift = lambda x: float(np.mean(x[last]))  # noqa: E731 (the mean over segments of the final drift)
+    b0 = float(np.asarray(b_star).mean()) if global_b is None else global_b
+    return BiasReport(b0, rms(raw), drift(raw), rms(cor), drift(cor))
 
 
 def window_inconsistency(a_bar: np.ndarray, v: np.ndarray, segment: np.ndarray, dt: float,
@@ -213,35 +243,68 @@ def normalisation(drive: Drive, grade: np.ndarray | None, acc_bar: np.ndarray, t
 
 
 def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = None,
-            require_splits: bool = True) -> Prepared:
+            require_splits: bool = True, split: str | SplitRule | None = None, acc_frame: str = "auto",
+            kappa: float | None = None) -> Prepared:
     """Run the preprocessing of paper sections 3 and 3.1 on a validated drive.
 
-    With `b_star` given (a trained run applied to new data), the target is corrected with it instead
-    of a bias estimated here. `require_splits=False` (inspect) accepts drives too short to split.
+    The target is a_bar = a - b*_trip - kappa g h'(s) (eq. 34a): kappa from the accelerometer frame
+    (`acc_frame`: auto | kinematic | specific), b* per trip by eq. (35) on a - kappa g h'. With `b_star`
+    (and `kappa`) given (a trained run applied to new data), the target is corrected with them instead.
+    `split` is the `--split` rule; `require_splits=False` (inspect) accepts drives too short to split.
     """
     v, a, dt = drive.column("vel"), drive.column("acc"), drive.dt
     s = road_coordinate(v, dt)
-    splits = distance_splits(s, drive.official_split)
+    splits = distance_splits(s, drive.official_split, split, drive.trip_list(), drive.source)
     warnings: list[str] = []
     if require_splits and b_star is None and (not splits.val.any() or not splits.fit.any() or not splits.monitor.any()):
         raise DataError(
             f"{drive.source}: the drive ({splits.total_km:.2f} km) is too short to split into fit, monitor "
-            "and validation segments by distance"
+            f"and validation segments ({splits.rule})"
         )
-    if b_star is None:
-        b_star = estimate_bias(a, v, dt, splits.train)
-    acc_bar = a - b_star
     grade = altitude = None
     seg = drive.frame["segment"].to_numpy()
     if drive.has("alt"):
         grade, altitude = grade_by_segment(s, drive.column("alt"), v, seg, smoothing_m)
+    frame = _acc_frame(drive, a, v, grade, seg, splits.train, acc_frame, kappa)
+    a_kin = a - frame.kappa * G * grade if grade is not None and frame.kappa != 0.0 else a
+    trips: list[TripBias] = []
+    if b_star is None:
+        trips, per_sample = trip_biases(a_kin, drive, splits.train)
+        used = [t for t in trips if t.basis == "training"] or trips
+        b_global = float(sum(t.b_star * t.samples for t in used) / max(sum(t.samples for t in used), 1))
+    else:
+        per_sample, b_global = np.full(a.size, float(b_star)), float(b_star)
+    acc_bar = a_kin - per_sample
     prepared = Prepared(
         drive=drive, s=s, grade=grade, altitude=altitude, acc_bar=acc_bar, splits=splits,
-        bias=bias_report(a, v, dt, b_star),
+        bias=bias_report(a_kin, v, dt, per_sample, b_global, seg),
         window_inconsistency=window_inconsistency(acc_bar, v, seg, dt), warnings=warnings,
+        trip_bias=trips, acc_frame=frame,
     )
+    if frame.decision != "kinematic":
+        warnings.append(f"accelerometer frame: {frame.describe()}")
     prepared.scales = normalisation(drive, grade, acc_bar, splits.train, warnings)
     return prepared
+
+
+def check_options(drive: Drive, split: str | SplitRule | None, acc_frame: str) -> None:
+    """Refuse a `--split` or `--acc-frame` the drive cannot honour, before anything else is done with it."""
+    if not drive.has("alt"):
+        no_altitude(acc_frame, drive.source)
+    distance_splits(road_coordinate(drive.column("vel"), drive.dt), drive.official_split, split, drive.trip_list(),
+                    drive.source)
+
+
+def _acc_frame(drive: Drive, a: np.ndarray, v: np.ndarray, grade: np.ndarray | None, seg: np.ndarray,
+               train: np.ndarray, requested: str, kappa: float | None) -> AccFrame:
+    """The frame of the acceleration channel: given by a run, refused or kinematic without altitude, else decided."""
+    if kappa is not None:
+        return AccFrame("run", float(kappa), "as trained", "the trained run's kappa")
+    if grade is None:
+        return no_altitude(requested, drive.source)
+    e, x, grp = window_residuals(a, v, grade, seg, drive.trip_index(), train, drive.dt)
+    k, se = estimate_kappa(e, x, grp)
+    return decide(requested, k, se, int(e.size))
 
 
 def summary(prep: Prepared) -> dict[str, Any]:
@@ -252,10 +315,14 @@ def summary(prep: Prepared) -> dict[str, Any]:
         "train_end_km": round(prep.splits.train_end_km, 4),
         "fit_end_km": round(prep.splits.fit_end_km, 4),
         "distance_km": round(prep.splits.total_km, 4),
+        "split": prep.splits.rule,
         "bias_b_star": prep.bias.b_star,
         **{k: v_ for k, v_ in prep.bias.to_dict().items() if k != "b_star"},
+        "bias_per_trip": [t.to_dict() for t in prep.trip_bias],
         "window_inconsistency_mps2": prep.window_inconsistency,
     }
+    if prep.acc_frame is not None:
+        out["acc_frame"] = prep.acc_frame.to_dict()
     if "true_grade" in d.frame.columns and prep.grade is not None:
         moving = v > MOVING_MPS
         err = prep.grade[moving] - d.frame["true_grade"].to_numpy()[moving]

@@ -24,7 +24,8 @@ MIN_SPEED = 1.0
 def _prepared(run: LoadedRun, drive: Drive):
     drive = complete_drive(run.spec, drive)
     check_drive(run.spec, drive)
-    prep = prepare(drive, run.spec.grade.smoothing_m, b_star=run.b_star)
+    prep = prepare(drive, run.spec.grade.smoothing_m, b_star=run.b_star,
+                   kappa=float(run.state.get("acc_kappa", 0.0)) if drive.has("alt") else None)
     history = max(run.model.windows.values())
     ends = valid_ends(drive.frame["segment"].to_numpy(), history)
     if ends.size == 0:

@@ -9,6 +9,7 @@ from typing import Any, Callable
 import numpy as np
 
 from phvehicle.datasets.preprocessing import integrate, summary
+from phvehicle.datasets.splits import trip_groups
 from phvehicle.models import export, fused
 from phvehicle.models.postprocess import storage
 from phvehicle.models.registry import kind, kinds
@@ -187,6 +188,11 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         "warnings": warnings,
     }
     metrics["bias"]["b_star"] = metrics["bias"].pop("bias_b_star")
+    metrics["bias"]["per_trip"] = [t.to_dict() for t in prep.trip_bias]
+    metrics["data"]["split"] = prep.splits.rule
+    if prep.acc_frame is not None:
+        metrics["acc_frame"] = prep.acc_frame.to_dict()
+    metrics["rmse_val_per_file"] = _per_file(result, out_val, y_val)
     if truth is not None:
         metrics["truth"] = truth
     metrics["noise_estimate"] = ev.noise_estimate(prep, ends.val)
@@ -197,6 +203,20 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     write_text(paths.report, render_report(metrics, {k: Path(p).relative_to(paths.root).as_posix() for k, p in figures.items()}))
     write_json(paths.metrics, metrics)  # last: its presence marks a complete run
     return metrics
+
+
+def _per_file(result: FitResult, out_val: dict[str, np.ndarray], y_val: np.ndarray) -> list[dict[str, Any]]:
+    """Validation RMSE of each file that has validation windows (splits.trip_groups)."""
+    rows = []
+    bb = result.blackbox.outputs["val"] if result.blackbox is not None else None
+    for name, pos in trip_groups(result.prep.drive.trip_list(), result.ends.val):
+        row: dict[str, Any] = {"file": name, "windows": int(pos.size),
+                               "structured_fir": ev.rmse(out_val["a_fir"][pos], y_val[pos]),
+                               "proposed": ev.rmse(out_val["a_hat"][pos], y_val[pos])}
+        if bb is not None:
+            row["blackbox"] = ev.rmse(np.asarray(bb)[pos], y_val[pos])
+        rows.append(row)
+    return rows
 
 
 def _version() -> str:
@@ -258,6 +278,7 @@ def _write_state(result: FitResult, paths: RunPaths, metrics: dict[str, Any]) ->
         "mass_kg": result.spec.mass,
         "scales": result.prep.scales,
         "b_star": result.prep.bias.b_star,
+        "acc_kappa": result.prep.acc_frame.kappa if result.prep.acc_frame is not None else 0.0,
         "seed": result.config.seed,
         "parameters": {k: np.asarray(v).tolist() for k, v in result.values.items()},
         "gear_windows": {str(k): n for k, n in result.gear_windows.items()},

@@ -38,6 +38,32 @@ def _f(x: Any, fmt: str = ".4f") -> str:
     return str(x)
 
 
+def _data_preparation(m: Mapping[str, Any]) -> list[str]:
+    """Per-file validation RMSE, the split rule, the accelerometer frame and the per-trip bias b*."""
+    lines: list[str] = []
+    per_file = m.get("rmse_val_per_file") or []
+    if per_file:
+        bb = any("blackbox" in row for row in per_file)
+        lines += ["", "### Validation RMSE per file [m/s^2]", "",
+                  "| file | windows | proposed | structured FIR |" + (" black box |" if bb else ""),
+                  "|---|---|---|---|" + ("---|" if bb else "")]
+        for row in per_file:
+            lines.append(f"| {row['file']} | {row['windows']} | {_f(row.get('proposed'))} | {_f(row.get('structured_fir'))} |"
+                         + (f" {_f(row.get('blackbox'))} |" if bb else ""))
+    d, b, frame = m["data"], m["bias"], m.get("acc_frame") or {}
+    lines += ["", "## Data preparation", "", f"- Split: `{d.get('split')}` (docs/data.md, Splits)."]
+    if frame:
+        est = (f"kappa = {_f(frame.get('kappa_hat'), '.3f')} +- {_f(frame.get('kappa_se'), '.3f')} (1 s.e.)"
+               if frame.get("kappa_hat") is not None else "kappa not estimated")
+        lines.append(f"- Accelerometer frame: {est}; decision **{frame.get('decision')}**, kappa "
+                     f"{_f(frame.get('kappa'), '.3f')} in the target a - b* - kappa g h'(s) (eq. 34a): {frame.get('reason')}.")
+    trips = b.get("per_trip") or []
+    if trips:
+        lines += ["", "| trip | b* [m/s^2] | estimated on | samples |", "|---|---|---|---|"]
+        lines += [f"| {t['trip']} | {_f(t['b_star'], '+.5f')} | {t['basis']} | {t['samples']} |" for t in trips]
+    return lines
+
+
 def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
     """The run's human-readable report; figure paths are relative to the run folder."""
     d, r, rt = m["data"], m["rmse_val"], m["rmse_train"]
@@ -77,11 +103,14 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         lines.append(f"| {name} | {value:.3f} | | published, Lancia Delta data (different data) |")
     for name, value in PAPER:
         lines.append(f"| {name} | {value:.4f} | | published, Lancia Delta data (different data) |")
-    p = m["parameters"]
     lines += [
         "",
         "Published numbers come from the real Lancia Delta benchmark and are not comparable one to one with a",
         "run on other data; they are shown for scale only.",
+    ]
+    lines += _data_preparation(m)
+    p = m["parameters"]
+    lines += [
         "",
         "## Identified parameters",
         "",

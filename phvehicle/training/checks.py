@@ -31,7 +31,7 @@ def fit_data_checks(drive: Any, cfg: Any, spec: Any = None) -> list[str]:
     if km < MIN_FIT_KM:
         raise DataError(f"{src}: column 'vel': the drive covers {km:.2f} km in all {drive.n} rows; fit needs at least "
                         f"{MIN_FIT_KM:g} km, split by distance into fit, monitor and validation segments; record a longer drive")
-    train = distance_splits(s, drive.official_split).train
+    train = distance_splits(s, drive.official_split, getattr(cfg, "split", None), drive.trip_list(), src).train
     moving = v >= cfg.min_speed_mps
     n_train = int(np.sum(moving & train))
     if n_train < MIN_MOVING_SAMPLES:

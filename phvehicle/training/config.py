@@ -17,6 +17,9 @@ class TrainConfig:
     stage1: str = "lsq"
     lambda_fir: float = 3e-5  # ridge weight of eq. (41)
     min_speed_mps: float = 1.0  # samples slower than this are left out of every fit
+    # data protocol (docs/data.md): the training/validation split and the accelerometer frame
+    split: str = "auto"  # auto | paper | fraction:F | files:N
+    acc_frame: str = "auto"  # auto | kinematic | specific (eq. 34a)
     # stage 2, eq. (46)
     lr: float = 2e-4
     weight_decay: float = 1e-5  # lambda_res, Adam's coupled L2
@@ -43,6 +46,12 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.stage1 not in STAGE1_SOLVERS:
             raise ValueError(f"stage1 must be one of {', '.join(STAGE1_SOLVERS)}, got {self.stage1!r}")
+        from phvehicle.datasets.accframe import FRAMES
+        from phvehicle.datasets.splits import parse_split
+
+        object.__setattr__(self, "split", str(parse_split(self.split)))
+        if self.acc_frame not in FRAMES:
+            raise ValueError(f"--acc-frame {self.acc_frame!r}: expected one of {', '.join(FRAMES)}")
         for name in ("max_epochs", "batch", "gradient_epochs", "blackbox_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from phvehicle.datasets.preprocessing import Prepared, prepare
+from phvehicle.datasets.preprocessing import Prepared, check_options, prepare
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.features import FeatureMap
@@ -140,12 +140,13 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     """Step 1: resolve the spec's "auto" keys from the data, validate against the spec, preprocess, cut the
     protocol's windows, warn early."""
     t0 = time.perf_counter()
+    check_options(drive, cfg.split, cfg.acc_frame)
     resolution = resolve_spec(spec, drive)
     spec = resolution.spec
     drive = complete_drive(spec, drive)
     check_drive(spec, drive)
     early = checks.fit_data_checks(drive, cfg, spec)
-    prep = prepare(drive, spec.grade.smoothing_m)
+    prep = prepare(drive, spec.grade.smoothing_m, split=cfg.split, acc_frame=cfg.acc_frame)
     template = build_vehicle(spec, prep.scales, seed=cfg.seed)
     ends = protocol_ends(prep, max(template.windows.values()), cfg.min_speed_mps)
     if min(len(ends.fit), len(ends.monitor), len(ends.val)) == 0:
