@@ -171,6 +171,8 @@ def load_drive(
     if pieces[0].format == "benchmark":
         missing.discard("alt")
     notes = [note for p in pieces for note in p.notes]
+    if official:  # the benchmark's training and validation files are one recording: one trip, one b*
+        trips = [Trip(str(root), 0, len(frame))]
     drive = Drive(
         frame=frame,
         source=str(root),
