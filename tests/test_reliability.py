@@ -252,9 +252,9 @@ CASES: list[Case] = [
     Case("missing columns vel and trq", "columns", lambda d: _plain(d.drop(columns=["vel", "trq"])),
          Reject("vel", None, r"missing required column\(s\) 'vel'.*'trq'")),
     Case("missing column brk", "columns", lambda d: _plain(d.drop(columns="brk")),
-         Accept(note="the brake channel is off"), BRK_REQUIRED, BRK_REQUIRED),
+         Accept(note="the brake channel is off"), Accept(), BRK_REQUIRED),
     Case("brk declared absent (--columns brk=none)", "columns",
-         lambda d: _plain(d.drop(columns="brk"), ["--columns", "brk=none"]), Accept(), BRK_REQUIRED, BRK_REQUIRED),
+         lambda d: _plain(d.drop(columns="brk"), ["--columns", "brk=none"]), Accept(), Accept(), BRK_REQUIRED),
     Case("missing time column", "columns", lambda d: _plain(d.drop(columns="time")),
          Accept(same=True, note="no time column, 20 Hz assumed")),
     Case("extra columns (text and numbers)", "columns",
@@ -297,7 +297,7 @@ CASES: list[Case] = [
     # gear
     Case("gear 0 (neutral) while driving", "gear", lambda d: _plain(_set(d, slice(3000, 3100), "gear", 0)), Accept()),
     Case("gear 7 (not in the model spec)", "gear", lambda d: _plain(_set(d, slice(3000, 3100), "gear", 7)),
-         Accept(), GEAR7, GEAR7),
+         Accept(), Accept(), GEAR7),  # fit: `gears = "auto"` learns a 7th kernel (flagged as weak)
     Case("gear 2.5", "gear", lambda d: _plain(_set(d, slice(3000, 3100), "gear", 2.5)),
          Reject("gear", 3002, "non-integer")),
     Case("gear -1", "gear", lambda d: _plain(_set(d, slice(3000, 3100), "gear", -1)), Reject("gear", 3002, "outside 0..12")),

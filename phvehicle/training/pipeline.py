@@ -141,11 +141,11 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     protocol's windows, warn early."""
     t0 = time.perf_counter()
     check_options(drive, cfg.split, cfg.acc_frame)
+    early = checks.fit_data_checks(drive, cfg, spec)  # data that no spec can fit is refused first
     resolution = resolve_spec(spec, drive)
     spec = resolution.spec
     drive = complete_drive(spec, drive)
     check_drive(spec, drive)
-    early = checks.fit_data_checks(drive, cfg, spec)
     prep = prepare(drive, spec.grade.smoothing_m, split=cfg.split, acc_frame=cfg.acc_frame)
     template = build_vehicle(spec, prep.scales, seed=cfg.seed)
     ends = protocol_ends(prep, max(template.windows.values()), cfg.min_speed_mps)
