@@ -58,7 +58,6 @@ UNIT_BANDS = (  # slope band -> column, diagnosis (a slope near 1 is consistent)
     (3.0, 4.3, "vel", "vel looks like km/h (or ft/s); state the unit with --columns vel=<file column>:kmh"),
     (7.5, 12.5, "acc", "acc looks like it is in g; state the unit with --columns acc=<file column>:g"),
     (0.2, 0.75, "time", "the time column runs too fast for vel and acc: check its unit or clock (or is acc in ft/s^2?)"),
-    (1.35, 1.9, "time", "the time column runs too slow for vel and acc: check its unit or clock"),
 )
 GAP_FACTOR = 1.5  # a time step longer than GAP_FACTOR x the median step misses samples (bridged by interpolation)
 SEGMENT_GAP_FACTOR = 4.0  # a step longer than this x the median step (3 or more missing samples) starts a segment
