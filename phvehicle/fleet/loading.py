@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from phvehicle.datasets.io import load_drive, parse_column_map
-from phvehicle.datasets.schema import DT, DataError, Drive
+from phvehicle.datasets.schema import DT, DataError, Drive, Trip
 from phvehicle.fleet.inputs import Vehicle
 
 
@@ -46,5 +46,7 @@ def load_vehicle(vehicle: Vehicle, columns: str | None, *, drop_invalid: bool = 
     source = str(vehicle.folder) if vehicle.folder is not None else (
         str(vehicle.trips[0].path) if len(vehicle.trips) == 1 else f"{vehicle.name} ({len(vehicle.trips)} trips)")
     drive = Drive(frame=frame, source=source, format=first.format, dt=first.dt, absent=first.absent,
-                  official_split=None, truth=first.truth, notes=[n for d in drives for n in d.notes])
+                  official_split=None, truth=first.truth, notes=[n for d in drives for n in d.notes],
+                  conversions=[c for d in drives for c in d.conversions], gear_source=first.gear_source,
+                  trips=[Trip(r.file, r.start, r.stop) for r in ranges])  # per-trip b*, as `fit FOLDER`
     return drive, ranges
