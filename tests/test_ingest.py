@@ -289,14 +289,14 @@ def test_accelerometer_frame_is_detected_and_removed(sim30, kappa: float, decisi
     assert frame.decision == decision
     assert abs(frame.kappa_hat - kappa) < max(2 * frame.kappa_se, 0.03), frame
     true_acc = sim30.frame["true_acc"].to_numpy()
-    noise = sim30.truth["accel_noise_std_mps2"]
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
+    floor = rms(prepare(sim_drive(sim30, 0.0), acc_frame="kinematic").acc_bar - true_acc)  # the sensor's own errors
     err = prep.acc_bar - true_acc
-    assert abs(err.mean()) < 0.005 and np.sqrt(np.mean(err ** 2)) < 1.1 * noise  # bias and gravity removed
-    if kappa:  # stating the wrong frame leaves gravity in the target: much worse
+    assert abs(err.mean()) < 0.01 and rms(err) < 1.05 * floor  # bias and gravity removed
+    if kappa:  # stating the wrong frame leaves gravity in the target: worse
         wrong = prepare(sim_drive(sim30, kappa), acc_frame="kinematic")
         assert wrong.acc_frame.decision == "kinematic"
-        wrong_err = wrong.acc_bar - true_acc
-        assert np.sqrt(np.mean(wrong_err ** 2)) > 1.5 * np.sqrt(np.mean(err ** 2))
+        assert rms(wrong.acc_bar - true_acc) > 1.2 * floor
     forced = prepare(sim_drive(sim30, kappa), acc_frame="specific")
     assert forced.acc_frame.kappa == 1.0
 

@@ -25,6 +25,9 @@ WINDOW_S = 5.0  # window length W
 MIN_WINDOWS = 40  # fewer windows (200 s of driving): kappa is not identified
 JACKKNIFE_BLOCKS = 20
 Z = 2.0  # a hypothesis kappa = 0 or 1 is kept when within Z standard errors
+# ... or within this much: 0.05 g h' is 0.025 m/s^2 on a 5 % grade, the size of an accelerometer's bias, and a
+# 1-2 % speed-scale error or a mounting pitch shifts the estimate by about 0.01-0.03 without any gravity in it
+KAPPA_TOLERANCE = 0.05
 
 
 @dataclass(frozen=True)
@@ -111,16 +114,19 @@ def decide(requested: str, kappa: float, se: float, windows: int) -> AccFrame:
     if np.isnan(kappa) or np.isnan(se):
         return AccFrame(requested, 0.0, "kinematic", f"too little driving to estimate kappa (< {MIN_WINDOWS} windows); "
                         "the paper's kinematic acceleration is assumed", **est)
-    near0, near1 = abs(kappa) <= Z * se, abs(kappa - 1.0) <= Z * se
+    near0 = abs(kappa) <= max(Z * se, KAPPA_TOLERANCE)
+    near1 = abs(kappa - 1.0) <= max(Z * se, KAPPA_TOLERANCE)
     if near0 and near1:
         return AccFrame(requested, 0.0, "kinematic", "the road's grade varies too little to tell 0 from 1; the paper's "
                         "kinematic acceleration is assumed", **est)
     if near0:
-        return AccFrame(requested, 0.0, "kinematic", f"kappa is within {Z:g} s.e. of 0 (gravity compensated)", **est)
+        return AccFrame(requested, 0.0, "kinematic", f"kappa is within {Z:g} s.e. (or {KAPPA_TOLERANCE:g}) of 0 "
+                        "(gravity compensated)", **est)
     if near1:
-        return AccFrame(requested, 1.0, "specific", f"kappa is within {Z:g} s.e. of 1 (a raw accelerometer)", **est)
-    return AccFrame(requested, float(kappa), "partial", f"kappa differs from 0 and 1 by more than {Z:g} s.e.; the "
-                    "estimate is used as a grade gain in the target (eq. 34a)", **est)
+        return AccFrame(requested, 1.0, "specific", f"kappa is within {Z:g} s.e. (or {KAPPA_TOLERANCE:g}) of 1 "
+                        "(a raw accelerometer)", **est)
+    return AccFrame(requested, float(kappa), "partial", f"kappa differs from 0 and 1 by more than {Z:g} s.e. and "
+                    f"{KAPPA_TOLERANCE:g}; the estimate is used as a grade gain in the target (eq. 34a)", **est)
 
 
 def no_altitude(requested: str, source: str) -> AccFrame:
