@@ -181,8 +181,13 @@ def _version() -> str:
 def _load(args: argparse.Namespace, path: Path | None = None) -> Any:
     from phvehicle.datasets.io import load_drive, parse_column_map
 
-    return load_drive(path or args.data, parse_column_map(args.columns), drop_invalid=args.drop_invalid,
-                      resample=args.resample)
+    cmap = parse_column_map(args.columns)
+    drive = load_drive(path or args.data, cmap, drop_invalid=args.drop_invalid, resample=args.resample)
+    for name, column in (cmap or {}).items():  # the protocol never reads truth: say so when a user maps it in
+        if isinstance(column, str) and column.startswith("true_"):
+            drive.notes.append(f"--columns {name}={column}: '{column}' is the simulator's ground truth, not a "
+                               "measurement; results on it are not comparable with those on measured data")
+    return drive
 
 
 def _print_json(obj: Any) -> None:
@@ -481,23 +486,10 @@ COMMANDS = {"simulate": cmd_simulate, "inspect": cmd_inspect, "fit": cmd_fit, "f
             "predict": cmd_predict, "export": cmd_export}
 
 
-def _pin_threads() -> None:
-    """Numerical libraries use PHVEHICLE_THREADS threads (default 1) unless their own variable is set:
-    a result then does not depend on the machine's core count. Effective only before numpy loads."""
-    if "numpy" in sys.modules:
-        return
-    n = os.environ.get("PHVEHICLE_THREADS", "1")
-    if not n.isdigit() or int(n) < 1:
-        return  # `fit` reports the bad value
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, n)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     # numpy's BLAS starts one thread per core unless told before it loads; PHVEHICLE_THREADS sets both
     for key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(key, os.environ.get("PHVEHICLE_THREADS", "1"))
-    _pin_threads()
     args = build_parser().parse_args(argv)
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

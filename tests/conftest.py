@@ -48,6 +48,16 @@ def random_params(vm, seed: int = 1) -> dict[str, np.ndarray]:
     return vals
 
 
+@pytest.fixture(autouse=True)
+def _fresh_nnodely_names():
+    """nnodely's object names are process-global: every test starts (and leaves) without any."""
+    from phvehicle.models.nnadapter import nn
+
+    nn.clearNames()
+    yield
+    nn.clearNames()
+
+
 @pytest.fixture(scope="session")
 def short_drive_dir(tmp_path_factory) -> Path:
     """An 8-minute simulated drive (drive.csv + truth.json)."""

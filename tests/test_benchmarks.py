@@ -1,4 +1,5 @@
-"""The benchmark harness runs (smoke, no timings asserted) and the fast evaluators agree with nnodely."""
+"""The benchmark harness runs (smoke, no timings asserted); the fused evaluator is scripted and checks its
+inputs; the tracing helper matches the export. Parity of every implementation: tests/test_parity.py."""
 
 from __future__ import annotations
 
@@ -14,24 +15,14 @@ import torch
 from conftest import REPO, SCALES, random_params, random_series
 from phvehicle.models import export, fused
 from phvehicle.models.evaluate import graph_windows, run_graph
-from phvehicle.models.spec import load_spec, spec_from_dict
+from phvehicle.models.spec import load_spec
 from phvehicle.models.vehicle import build_vehicle
 
 sys.path.insert(0, str(REPO / "benchmarks"))
 from tracing import trace_standalone  # noqa: E402
 
-SPECS = {
-    "default": None,
-    "local_window_grade": {"grade": {"mode": "local_window"}},
-    "road_c0_c1_c2_no_brake": {"road": {"terms": ["c0", "c1", "c2"]}, "brake": {"enabled": False}},
-    "no_residual": {"residual": {"enabled": False}},
-    "short_kernels_small_residual": {"vehicle": {"n_h": 10},
-                                     "residual": {"hidden": [16, 8, 4], "features": ["drive_history", "velocity"]}},
-}
-
-
-def _vehicle(raw):
-    spec = load_spec() if raw is None else spec_from_dict(raw)
+def _vehicle():
+    spec = load_spec()
     vm = build_vehicle(spec, SCALES, with_losses=False)
     vals = random_params(vm, seed=3)  # Glorot-initialised residual layers, backbone kernels ~ N(0, 0.05)
     if spec.residual.enabled:  # the zero-initialised last layer made active, as in a fitted model
@@ -54,31 +45,8 @@ def _windows(vm, n=1500):
     return w
 
 
-@pytest.mark.parametrize("name", list(SPECS))
-def test_fused_evaluator_matches_nnodely(name):
-    vm = _vehicle(SPECS[name])
-    w = _windows(vm)
-    ref64, ref32 = run_graph(vm, w, float64=True), run_graph(vm, w)
-    f64, f32 = fused.fused_model(vm, torch.float64), fused.fused_model(vm, torch.float32)
-    o64, o32 = f64.predict(w), f32.predict(w)
-    assert set(o64) == set(ref64)
-    for k in ref64:
-        # float64: the folding is exact; float32: within 1e-6 of nnodely's graph in float64 and in float32
-        np.testing.assert_allclose(o64[k], ref64[k], rtol=0, atol=1e-9, err_msg=k)
-        np.testing.assert_allclose(o32[k], ref64[k], rtol=0, atol=1e-6, err_msg=k)
-        np.testing.assert_allclose(o32[k], ref32[k], rtol=0, atol=1e-6, err_msg=k)
-    u, g = f32.pack(w)
-    with torch.inference_mode():
-        a32 = f32.run_a_hat(torch.as_tensor(u, dtype=torch.float32), torch.as_tensor(g, dtype=torch.float32)).numpy()
-        a64 = f64.run_a_hat(torch.as_tensor(u, dtype=torch.float64), torch.as_tensor(g, dtype=torch.float64)).numpy()
-    np.testing.assert_allclose(a32, ref64["a_hat"], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(a64, ref64["a_hat"], rtol=0, atol=1e-9)
-    steps = [f64.step({k: v[i:i + 1] for k, v in w.items()}) for i in range(0, len(u), 53)]
-    np.testing.assert_allclose(steps, ref64["a_hat"][::53], rtol=0, atol=1e-9)
-
-
 def test_fused_evaluator_is_scripted_and_rejects_bad_windows():
-    vm = _vehicle(None)
+    vm = _vehicle()
     model = fused.fused_model(vm)
     assert getattr(model, "_scripted", None) is not None
     w = _windows(vm, 300)
@@ -89,7 +57,7 @@ def test_fused_evaluator_is_scripted_and_rejects_bad_windows():
 
 
 def test_traced_standalone_matches_the_export(tmp_path):
-    vm = _vehicle(None)
+    vm = _vehicle()
     w = _windows(vm, 400)
     module = export.load_standalone(export.export_torch(vm, tmp_path))
     order = export.onnx_input_order(vm)

@@ -193,18 +193,14 @@ def test_onnx_inputs_in_documented_order_with_dynamic_batch(exported, vehicle) -
     assert output_names(vehicle) == ["a_hat", "a_fir", "a_grade", "a_drive", "a_road", "a_brake", "a_res"]  # eq. (18) order
 
 
-@pytest.mark.parametrize("runner", ["standalone", "onnx_batch64", "onnx_batch1"])
-def test_exports_agree_with_nnodely(runner, exported, windows, reference) -> None:
-    if runner == "standalone":
-        got = call_standalone(load_standalone(exported["files"]["torch"]), windows)
-        ref = reference
-    elif runner == "onnx_batch64":
-        got, ref = run_onnx(exported["files"]["onnx"], windows, batch=64), reference
-        assert len(ref["a_hat"]) % 64 != 0  # a partial last batch too
-    else:
-        few = {k: v[:20] for k, v in windows.items()}
-        got, ref = run_onnx(exported["files"]["onnx"], few, batch=1), {k: v[:20] for k, v in reference.items()}
-    assert max_diff(got, ref) < TOL
+@pytest.mark.parametrize("batch", [64, 1])
+def test_onnx_agrees_with_nnodely_at_any_batch_size(batch, exported, windows, reference) -> None:
+    """A partial last batch and single-window batches (the dynamic batch axis); the full parity matrix
+    of every implementation is tests/test_parity.py."""
+    few = windows if batch == 64 else {k: v[:20] for k, v in windows.items()}
+    ref = reference if batch == 64 else {k: v[:20] for k, v in reference.items()}
+    assert batch == 1 or len(ref["a_hat"]) % 64 != 0
+    assert max_diff(run_onnx(exported["files"]["onnx"], few, batch=batch), ref) < TOL
 
 
 def test_standalone_runs_where_nnodely_cannot_be_imported(exported, vehicle, windows, reference, tmp_path) -> None:

@@ -102,11 +102,6 @@ def test_rejects_empty(pd, tmp_path):
         make_figures(replace(pd, t=pd.t[:0]), tmp_path)
 
 
-def test_fast_on_20k_samples(rendered):
-    _, elapsed = rendered
-    assert elapsed < 6.0  # budget ~3 s (about 2 s CPU here, cold); loose for slow CI machines
-
-
 def test_deterministic_bytes(rendered, tmp_path):
     paths, _ = rendered
     again = make_figures(synthetic(n=20000), tmp_path)

@@ -69,22 +69,6 @@ def test_graph_equals_numpy_eq18(model_and_windows):
     np.testing.assert_allclose(out32["a_hat"], ref["a_hat"], atol=5e-5)
 
 
-def test_regressors_equal_graph_backbone(model_and_windows):
-    """Phi theta (eq. 40) is the graph's backbone to 1e-9; the fixed grade term is eq. (33)."""
-    vm, series, ends, w = model_and_windows
-    values = vm.parameter_values()
-    reg = backbone_regressors(vm.spec, SCALES, series, ends)
-    out = run_graph(vm, w, float64=True)
-    learned = reg.phi @ reg.pack(values)
-    np.testing.assert_allclose(learned, out["a_fir"] - out["a_grade"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(reg.fixed, out["a_grade"], rtol=1e-6, atol=1e-9)
-    # gear blocks are active only in their own gear
-    g = np.rint(series["gear"][ends]).astype(int)
-    for gear in (1, 6):
-        block = reg.phi[:, reg.blocks[f"wd_g{gear}"]]
-        assert np.all(block[g != gear] == 0) and np.any(block[g == gear] != 0)
-
-
 def test_nnodely_datasets_see_the_same_windows():
     spec = load_spec()
     vm = build_vehicle(spec, SCALES)

@@ -61,7 +61,7 @@ def test_irls_without_outliers_equals_plain_lsq_closely():
 
 
 def test_epoch_zero_is_a_candidate():
-    h = History(val={"fit": [0.9, 0.7, 0.8]})
+    h = History(monitor={"fit": [0.9, 0.7, 0.8]})
     assert select_epoch(h) == 2 and select_epoch(h, epoch0=0.75) == 2 and select_epoch(h, epoch0=0.6) == 0
     data = ResidualSet(np.zeros((4, 1)), np.array([0.0, 1.0, 2.0, 3.0]), np.array([0.0, 1.0, 1.0, 1.0]))
     assert abs(backbone_loss(data, 0.5) - (0 + 0 + 4 + 16) / 4) < 1e-6

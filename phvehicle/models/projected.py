@@ -74,9 +74,8 @@ class _ProjectedAdamStep:
 class ProjectedAdam(nn.Optimizer):
     """An `nnodely.Optimizer` whose torch optimizer clips then projects after every step."""
 
-    def __init__(self, infos: Mapping[str, ParamInfo], clip_norm: float | None = 5.0,
-                 optimizer_defaults: dict | None = None, optimizer_params: list | None = None) -> None:
-        super().__init__("ProjectedAdam", optimizer_defaults or {}, optimizer_params or [])
+    def __init__(self, infos: Mapping[str, ParamInfo], clip_norm: float | None = 5.0) -> None:
+        super().__init__("ProjectedAdam", {}, [])
         self.bounds = {n: i.bounds() for n, i in infos.items() if i.constraint != "signed"}
         self.clip_norm = clip_norm
 

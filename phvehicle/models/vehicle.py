@@ -93,8 +93,9 @@ def build_vehicle(
 
     `scales` holds the normalisation constants of the official training segment (SCALE_NAMES);
     `params` optionally gives parameter values (a fitted or loaded model). With `with_losses` the
-    graph also carries the losses: 'fit_fir' (eq. 41, stage-1 gradient path), 'fit' and 'pen'
-    (eq. 46, stage 2). The inference/export graph is built with `with_losses=False`.
+    graph also carries the loss 'fit_fir' (eq. 41) that the stage-1 gradient path trains; stage 2
+    trains the residual's losses of eq. (46) in `frozen.build_frozen`. The inference/export graph is
+    built with `with_losses=False`.
     """
     nn.clearNames()
     init = {k: np.asarray(v, dtype=np.float64).tolist() for k, v in (params or {}).items()}
@@ -126,11 +127,7 @@ def build_vehicle(
             m.addModel(k.name, [nn.Output(k.output, streams[k.name])])
     m.addModel("full", [nn.Output("a_hat", a_hat)])
     if with_losses:
-        target = nn.Input(TARGET).last()
-        s_a = scale["s_a"]
-        m.addMinimize("fit_fir", a_fir, target, "mse")
-        if "residual" in built:
-            add_residual_losses(m, a_hat, built["residual"].stream, s_a, target)
+        m.addMinimize("fit_fir", a_fir, nn.Input(TARGET).last(), "mse")
     m.neuralizeModel(spec.vehicle.sample_time_s)
     return VehicleModel(spec, dict(scales), m, built, nnadapter.input_windows(m), with_losses)
 

@@ -18,7 +18,6 @@ from phvehicle.report import evaluation as ev
 from phvehicle.report.loadrun import LoadedRun, load_run
 from phvehicle.report.run import write_text
 
-MIN_SPEED = 1.0
 
 
 def _prepared(run: LoadedRun, drive: Drive):
@@ -61,12 +60,12 @@ def _outside_warning(flag: np.ndarray) -> list[str]:
 
 
 def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
-    """RMSE (moving samples, v >= 1 m/s, identified gears) and port diagnostics of a run on a drive."""
+    """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive."""
     run = load_run(root)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     out = ev.outputs_at(run.model, prep, ends)
-    moving = (prep.drive.column("vel")[ends] >= MIN_SPEED) & ~flag
+    moving = (prep.drive.column("vel")[ends] >= run.min_speed_mps) & ~flag
     y = prep.acc_bar[ends]
     values = run.model.parameter_values()
     flags = ev.outside_range(prep, ends[moving], run.state.get("input_ranges", {}), run.model.windows)

@@ -47,8 +47,14 @@ COLORS = {
     "U": "tab:orange",
     "H": "black",
 }
-STAGE_TITLES = {"select": "epoch selection (fit 0-30 km, monitor 30-36 km)",
-                "final": "final residual (0-36 km)", "blackbox": "black-box baseline"}
+def stage_titles(pd: PlotData) -> dict[str, str]:
+    """Training-curve titles with the run's own split distances."""
+    if pd.fit_end_km is None or pd.train_end_km is None:
+        return {"select": "epoch selection (fit, monitor)", "final": "final residual (official training segment)",
+                "blackbox": "black-box baseline"}
+    fit, train = pd.fit_end_km, pd.train_end_km
+    return {"select": f"epoch selection (fit 0-{fit:.1f} km, monitor {fit:.1f}-{train:.1f} km)",
+            "final": f"final residual (0-{train:.1f} km)", "blackbox": "black-box baseline"}
 
 _RC = {
     "figure.dpi": DPI,
@@ -95,7 +101,7 @@ def white_noise_asd(sigma: float, dt: float) -> float:
 def transient_window(pd: PlotData, seconds: float = 30.0) -> slice:
     """The `seconds`-long validation window with the largest variance of the measured acceleration.
 
-    Windows that straddle a time gap (> 1.5 dt), or that contain standstill (v < 1 m/s, where the
+    Windows that straddle a time gap (> 1.5 dt), or that contain standstill (v < `min_speed`, where the
     model is not fitted and static friction holds the car), are avoided when another window exists;
     ties go to the earliest window. The whole record is returned when it is shorter than `seconds`.
     """
@@ -119,7 +125,7 @@ def transient_window(pd: PlotData, seconds: float = 30.0) -> slice:
             var = np.where(gaps_in == 0, var, -np.inf)
     v = np.asarray(pd.v, dtype=float)
     if len(v) == n:
-        cs = np.concatenate(([0], np.cumsum(v < 1.0)))
+        cs = np.concatenate(([0], np.cumsum(v < pd.min_speed)))
         stopped = cs[w:] - cs[:-w]  # standstill samples inside window [i, i + w)
         if np.any((stopped == 0) & np.isfinite(var)):
             var = np.where(stopped == 0, var, -np.inf)
@@ -139,10 +145,11 @@ def _rmse(pred: np.ndarray | None, target: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e * e))) if len(e) else float("nan")
 
 
-def _rmse_label(name: str, pred: np.ndarray | None, target: np.ndarray, v: np.ndarray | None = None) -> str:
-    """Legend label with the RMSE over the moving samples (v >= 1 m/s), as in metrics.json."""
+def _rmse_label(name: str, pred: np.ndarray | None, target: np.ndarray, v: np.ndarray | None = None,
+                min_speed: float = 1.0) -> str:
+    """Legend label with the RMSE over the moving samples (v >= min_speed), as in metrics.json."""
     if pred is not None and v is not None and len(v) == len(target):
-        moving = np.asarray(v) >= 1.0
+        moving = np.asarray(v) >= min_speed
         pred, target = np.asarray(pred)[moving], np.asarray(target)[moving]
     r = _rmse(pred, target)
     return f"{name}: RMSE {r:.4f}" if np.isfinite(r) else name
@@ -188,16 +195,16 @@ def fig_transient(pd: PlotData) -> Figure:
         s = float(pd.noise_std)
         ax.axhspan(-s, s, color=COLORS["noise"], alpha=0.3, lw=0, label=f"noise ±σ: σ = {s:.3f}")
     ax.plot(t, pd.a_meas[sl], color=COLORS["meas_dark"], lw=1.6, alpha=0.55, label="measured $\\bar a$")
-    ax.plot(t, pd.a_fir[sl], color=COLORS["fir"], lw=1.0, label=_rmse_label("structured FIR", pd.a_fir, pd.a_meas, pd.v))
+    ax.plot(t, pd.a_fir[sl], color=COLORS["fir"], lw=1.0, label=_rmse_label("structured FIR", pd.a_fir, pd.a_meas, pd.v, pd.min_speed))
     if pd.a_bb is not None:
         ax.plot(t, pd.a_bb[sl], color=COLORS["bb"], lw=1.0, ls="--",
-                label=_rmse_label("black box", pd.a_bb, pd.a_meas, pd.v))
-    ax.plot(t, pd.a_hat[sl], color=COLORS["proposed"], lw=1.3, label=_rmse_label("proposed", pd.a_hat, pd.a_meas, pd.v))
+                label=_rmse_label("black box", pd.a_bb, pd.a_meas, pd.v, pd.min_speed))
+    ax.plot(t, pd.a_hat[sl], color=COLORS["proposed"], lw=1.3, label=_rmse_label("proposed", pd.a_hat, pd.a_meas, pd.v, pd.min_speed))
     ax.axhline(0.0, color="0.5", lw=0.6)
     ax.set_ylabel("acceleration [m/s²]")
     ax.set_title(f"Validation transient {t[0]:.0f}–{t[-1]:.0f} s (max. acceleration variance): "
                  "proposed (red) vs measured (black)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), title="validation RMSE, v ≥ 1 m/s [m/s²]", title_fontsize=8,
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), title=f"validation RMSE, v ≥ {pd.min_speed:g} m/s [m/s²]", title_fontsize=8,
               borderaxespad=0.0)
     if pd.noise_std is None:
         ax.text(1.02, 0.02, "noise level unknown", transform=ax.transAxes, fontsize=8, va="bottom")
@@ -395,7 +402,7 @@ def fig_training(pd: PlotData) -> Figure:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("epoch")
         ax.set_ylabel("normalised loss [-]")
-        ax.set_title(STAGE_TITLES.get(s, s), fontsize=9)
+        ax.set_title(stage_titles(pd).get(s, s), fontsize=9)
         ax.legend(loc="upper right")
     fig.suptitle("Training curves: the monitor-loss minimum sets the final epoch count", fontsize=10)
     return fig

@@ -240,11 +240,11 @@ def _figures(result: FitResult, paths: RunPaths, out: dict[str, np.ndarray], a_b
     forces = {k.name: M * o[k.output] for k in kinds() if k.output in o}
     vals = result.values
     history = {"select": {"train": result.history_select.train.get("fit", []),
-                          "monitor": result.history_select.val.get("fit", [])},
+                          "monitor": result.history_select.monitor.get("fit", [])},
                "final": {"train": result.history_final.train.get("fit", []), "monitor": []}}
     if result.blackbox is not None:
         history["blackbox"] = {"train": result.blackbox.history.train.get("bb", []),
-                               "monitor": result.blackbox.history.val.get("bb", [])}
+                               "monitor": result.blackbox.history.monitor.get("bb", [])}
     truth = prep.drive.truth or {}
     # v_free covers the longest contiguous validation stretch, which is `run`
     pd = PlotData(
@@ -254,7 +254,8 @@ def _figures(result: FitResult, paths: RunPaths, out: dict[str, np.ndarray], a_b
         brake_kernel=np.ravel(vals["wb"]) if "wb" in vals else None, history=history,
         selected_epoch=result.selected_epoch,
         v_int_hat=integrate(o["a_hat"], v[0], dt), v_int_meas=integrate(a, v[0], dt), v_free=v_free,
-        noise_std=truth.get("accel_noise_std_mps2"), dt=dt, mass=M,
+        noise_std=truth.get("accel_noise_std_mps2"), dt=dt, mass=M, min_speed=result.config.min_speed_mps,
+        fit_end_km=prep.splits.fit_end_km, train_end_km=prep.splits.train_end_km,
     )
     return make_figures(pd, paths.figures)
 
@@ -265,7 +266,7 @@ def _write_history(result: FitResult, paths: RunPaths) -> None:
                           ("blackbox", result.blackbox.history if result.blackbox else None, "bb")):
         if h is None:
             continue
-        tr, va = h.train.get(key, []), h.val.get(key, [])
+        tr, va = h.train.get(key, []), h.monitor.get(key, [])
         for i, x in enumerate(tr):
             rows.append(f"{stage},{i + 1},{x:.9g},{va[i]:.9g}" if i < len(va) else f"{stage},{i + 1},{x:.9g},")
     write_text(paths.history, "\n".join(rows) + "\n")
@@ -283,6 +284,7 @@ def _write_state(result: FitResult, paths: RunPaths, metrics: dict[str, Any]) ->
         "parameters": {k: np.asarray(v).tolist() for k, v in result.values.items()},
         "gear_windows": {str(k): n for k, n in result.gear_windows.items()},
         "min_gear_windows": MIN_GEAR_WINDOWS,
+        "min_speed_mps": result.config.min_speed_mps,
         "input_ranges": metrics["extrapolation"]["input_ranges"],
         "data": metrics["data"],
     })

@@ -27,6 +27,11 @@ class LoadedRun:
         return float(self.state["b_star"])
 
     @property
+    def min_speed_mps(self) -> float:
+        """The protocol's moving-sample threshold the run was fitted with (RMSE counts v >= it)."""
+        return float(self.state.get("min_speed_mps", self.state.get("data", {}).get("min_speed_mps", 1.0)))
+
+    @property
     def gear_windows(self) -> dict[int, int]:
         return {int(k): int(v) for k, v in self.state.get("gear_windows", {}).items()}
 

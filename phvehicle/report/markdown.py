@@ -83,6 +83,9 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         "",
         "## Validation accuracy",
         "",
+        f"RMSE counts the moving samples only (v >= {_f(d.get('min_speed_mps', 1.0), 'g')} m/s), in every table "
+        "and figure of this report.",
+        "",
         f"| model | validation RMSE [m/s^2] | training RMSE [m/s^2] | RMSE / floor | RMSE / noise{ref_note} | source |",
         "|---|---|---|---|---|---|",
     ]

@@ -25,7 +25,7 @@ class PlotData:
     - `v_int_hat`, `v_int_meas`: speed from integrating predicted and measured acceleration from the
       measured initial speed [m/s]; `v_free`: closed-loop free-run speed (or None).
     - `noise_std`: accelerometer noise std [m/s^2] when known (the simulator's truth), else None;
-      `dt` [s]; `mass` [kg].
+      `dt` [s]; `mass` [kg]; `min_speed` [m/s], the run's `min_speed_mps` (moving samples).
     """
 
     t: np.ndarray
@@ -48,4 +48,7 @@ class PlotData:
     noise_std: float | None
     dt: float = 0.05
     mass: float = 1500.0
+    min_speed: float = 1.0  # m/s: the protocol's moving samples (RMSE labels, transient window)
+    fit_end_km: float | None = None  # the run's split distances (training-curve titles)
+    train_end_km: float | None = None
     extra: dict[str, object] = field(default_factory=dict)

@@ -69,10 +69,11 @@ class _ProgressVisualizer(nn.visualizer.EmptyVisualizer):
 
 @dataclass
 class History:
-    """Per-epoch losses of one nnodely training run."""
+    """Per-epoch losses of one nnodely training run: on the training windows and on the monitor windows
+    (nnodely's "validation" dataset; the protocol's validation segment is never passed to training)."""
 
     train: dict[str, list[float]] = field(default_factory=dict)
-    val: dict[str, list[float]] = field(default_factory=dict)
+    monitor: dict[str, list[float]] = field(default_factory=dict)
     epochs_run: int = 0
 
 
@@ -111,6 +112,6 @@ def train(modely: Any, *, models: str, train_names: Sequence[str], val_names: Se
     for key, d in nnadapter.loss_history(modely).items():
         hist.train[key] = d.get("train", [])
         if "val" in d:
-            hist.val[key] = d["val"]
+            hist.monitor[key] = d["val"]
     hist.epochs_run = len(hist.train.get(watch, []))
     return hist

@@ -240,7 +240,8 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
                                  ((spec, prep.scales, values, cfg.seed), train_set, cfg.max_epochs, cfg), threads=_threads())
             jobs.append(final_job)
             train_set = None  # the child has its copy
-            say("final residual (0-36 km) training in a parallel process until the epoch selection ends")
+            say(f"final residual (0-{prep.splits.train_end_km:.1f} km) training in a parallel process until the "
+                "epoch selection ends")
     t["stage1_refit"] = time.perf_counter() - t0
     say(f"stage 1 refitted on 0-{prep.splits.train_end_km:.1f} km in {t['stage1_refit']:.2f} s")
 
@@ -277,7 +278,8 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
         h_final, trained, t["final_residual"] = final_job.result()
         values.update(trained)
     elif z is not None and selected > 0:
-        say(f"final residual: a newly initialised network trained for the selected {selected} epochs on 0-36 km")
+        say(f"final residual: a newly initialised network trained for the selected {selected} epochs on "
+            f"0-{prep.splits.train_end_km:.1f} km")
         h_final, trained = stage2.train_residual(vm, train_set, None, selected, cfg, "final", progress)
         values.update(trained)
     values, clamp_final = clamp_parameters(values, vm.params)

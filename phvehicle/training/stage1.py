@@ -123,7 +123,7 @@ def solve_gradient(vm: Any, train_names: list[str], cfg: Any, progress: Any = No
     opt = ProjectedAdam(vm.params, clip_norm=cfg.clip_norm)
     return train(
         vm.modely, models="backbone", train_names=train_names, val_names=None, epochs=cfg.gradient_epochs,
-        gains={"fit_fir": 1.0, "fit": 0.0, "pen": 0.0}, optimizer=opt, lr=cfg.gradient_lr,
+        gains={"fit_fir": 1.0}, optimizer=opt, lr=cfg.gradient_lr,
         weight_decay=2.0 * cfg.lambda_fir, batch=cfg.gradient_batch, watch="fit_fir", stage="stage1-gradient",
         progress=progress,
     )

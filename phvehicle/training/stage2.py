@@ -88,7 +88,7 @@ def train_residual(vm: VehicleModel, train_set: ResidualSet, val_set: ResidualSe
         if n > hist.epochs_run or n < 0:
             raise RuntimeError(f"stage 2 ({stage}): {n} epochs requested, {hist.epochs_run} trained")
         values = snapshots[n]
-        hist = History({k: v[:n] for k, v in hist.train.items()}, {k: v[:n] for k, v in hist.val.items()}, n)
+        hist = History({k: v[:n] for k, v in hist.train.items()}, {k: v[:n] for k, v in hist.monitor.items()}, n)
     return hist, split_first_layer(values, layout, "res")
 
 
@@ -116,7 +116,7 @@ def backbone_loss(data: ResidualSet, s_a: float) -> float:
 def select_epoch(history: History, epoch0: float | None = None) -> int:
     """The epoch with the lowest monitor loss of the acceleration term (section 4), 1-based; with the
     backbone's own loss `epoch0` as a candidate, 0 when no epoch beats it: the residual is rejected."""
-    val = history.val.get("fit") or history.train.get("fit")
+    val = history.monitor.get("fit") or history.train.get("fit")
     best = int(np.argmin(val))
     if epoch0 is not None and epoch0 <= val[best]:
         return 0

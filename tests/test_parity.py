@@ -1,0 +1,127 @@
+"""Every implementation of the forward pass against the canonical one, as one matrix (docs/equations.md,
+"Implementations of the forward pass"): implementation x model spec.
+
+Canonical: the nnodely graph in float64. Derived: the float32 graph as trained, the stage-1
+regressors (a_FIR = Phi theta + fixed), the stage-2 graph over the frozen backbone with its feature
+graph, the fused evaluator (float64, float32, its a_hat path, its numpy step). Generated: the
+standalone torch module, ONNX and the nnodely JSON round trip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import SCALES, random_params, random_series
+from phvehicle.models import export, fused
+from phvehicle.models.evaluate import graph_windows, run_graph
+from phvehicle.models.spec import load_spec, spec_from_dict
+from phvehicle.models.vehicle import TARGET, build_vehicle
+
+SPECS = {
+    "default": None,
+    "brake_off": {"brake": {"enabled": False}},
+    "local_window_grade": {"grade": {"mode": "local_window"}},
+    "single_gear": {"drive": {"gears": [1]}},
+    "residual_off": {"residual": {"enabled": False}},
+    "c0_c1_c2_short_kernels": {"vehicle": {"n_h": 10}, "road": {"terms": ["c0", "c1", "c2"]},
+                               "residual": {"hidden": [16, 8, 4], "features": ["drive_history", "velocity"]}},
+}
+# (implementation, tolerance against the float64 graph [m/s^2]); float32 paths are within float32 rounding
+IMPLEMENTATIONS = {
+    "graph_float32": 5e-6, "stage1_regressors": 1e-6, "stage2_frozen_graph": 5e-6,
+    "fused_float64": 1e-9, "fused_float32": 1e-6, "fused_a_hat_path": 1e-6, "fused_numpy_step": 1e-9,
+    "standalone_torch": 5e-6, "onnx": 5e-6, "json_roundtrip": 5e-6,
+}
+
+
+@pytest.fixture(scope="module", params=list(SPECS))
+def case(request, tmp_path_factory):
+    raw = SPECS[request.param]
+    spec = load_spec() if raw is None else spec_from_dict(raw)
+    base = build_vehicle(spec, SCALES)
+    values = random_params(base, seed=3)
+    if spec.residual.enabled:  # the zero-initialised last layer made active, as in a fitted model
+        last = f"res_W{len(spec.residual.hidden) + 1}"
+        values[last] = np.random.default_rng(4).normal(0, 0.3, base.params[last].shape)
+    vm = build_vehicle(spec, SCALES, values)
+    n = 900
+    series = random_series(n, seed=5, alt_window="alt" in vm.windows)
+    if spec.drive.gears == (1,):
+        series["gear"] = np.minimum(series["gear"], 1.0)
+    gear = series["gear"].copy()
+    gear[::17] += 0.5  # on the membership borders
+    gear[::29] = -1.0  # below the first center
+    gear[::31] = 9.0  # above the last
+    gear[::37] = 2.49
+    series["gear"] = gear
+    ends = np.arange(max(vm.windows.values()) + 2, n)
+    w = graph_windows(vm, series, ends)
+    ref = run_graph(vm, w, float64=True)
+    assert np.std(ref["a_hat"]) > 0.05
+    return dict(name=request.param, vm=vm, series=series, ends=ends, w=w, ref=ref,
+                folder=tmp_path_factory.mktemp(f"parity-{request.param}"))
+
+
+def _outputs(impl: str, c: dict) -> dict[str, np.ndarray]:
+    vm, w = c["vm"], c["w"]
+    inputs = {k: v for k, v in w.items() if k != TARGET}
+    if impl == "graph_float32":
+        return run_graph(vm, w)
+    if impl == "stage1_regressors":
+        from phvehicle.training.regressors import backbone_regressors
+
+        reg = backbone_regressors(vm.spec, SCALES, c["series"], c["ends"])
+        a_fir = reg.phi @ reg.pack(vm.parameter_values()) + reg.fixed
+        gear = c["series"]["gear"][c["ends"]]  # Phi reads integer gears of the spec (the data contract)
+        idx = np.flatnonzero((gear == np.rint(gear)) & np.isin(gear, [0, *vm.spec.drive.gears]))
+        return {"a_fir": a_fir[idx]}, idx
+    if impl == "stage2_frozen_graph":
+        if "residual" not in vm.channels:
+            pytest.skip("no residual: stage 2 does not run")
+        from phvehicle.models.features import FeatureMap, stack_first_layer
+        from phvehicle.models.frozen import BACKBONE_INPUT, build_frozen
+        from phvehicle.training.stage2 import first_layer_layout, residual_values
+
+        fmap = FeatureMap(vm.spec, SCALES)
+        z = fmap(c["series"], c["ends"])
+        layout = first_layer_layout(vm)
+        start = stack_first_layer(residual_values(vm), layout, "res")
+        a_fir = run_graph(vm, w)["a_fir"]
+        tr = build_frozen(vm.spec, SCALES, start, z.shape[1], 7)
+        x = {"z": z[:, None, :], BACKBONE_INPUT: a_fir[:, None, None], TARGET: np.zeros((len(z), 1, 1))}
+        return run_graph(tr, x)
+    if impl.startswith("fused"):
+        model = fused.fused_model(vm, torch.float32 if impl in ("fused_float32", "fused_a_hat_path") else torch.float64)
+        if impl == "fused_a_hat_path":
+            return {"a_hat": model.predict_a_hat(inputs)}
+        if impl == "fused_numpy_step":
+            idx = np.arange(0, len(c["ends"]), 41)
+            return {"a_hat": np.array([model.step({k: v[i:i + 1] for k, v in inputs.items()}) for i in idx])}, idx
+        return model.predict(inputs)
+    if impl == "standalone_torch":
+        return export.call_standalone(export.load_standalone(export.export_torch(vm, c["folder"])), inputs)
+    if impl == "onnx":
+        return export.run_onnx(export.export_onnx(vm, c["folder"]), inputs)
+    if impl == "json_roundtrip":
+        loaded = export.load_model_json(export.save_model_json(vm, c["folder"]))
+        return run_graph(replace(export.inference_model(vm), modely=loaded), inputs)
+    raise AssertionError(impl)
+
+
+@pytest.mark.parametrize("impl", list(IMPLEMENTATIONS))
+def test_implementation_agrees_with_the_canonical_graph(impl, case):
+    got = _outputs(impl, case)
+    ref = case["ref"]
+    if isinstance(got, tuple):  # a subsample
+        got, idx = got
+        ref = {k: v[idx] for k, v in ref.items()}
+    assert got, impl
+    generated = impl in ("standalone_torch", "onnx", "json_roundtrip", "fused_float64", "fused_float32")
+    if generated:  # every output of the inference graph, none missing, none extra
+        assert set(got) == set(ref), (sorted(got), sorted(ref))
+    for key in got:
+        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=IMPLEMENTATIONS[impl], err_msg=f"{impl} {key}")
