@@ -32,6 +32,16 @@ def random_series(n: int, seed: int = 0, alt_window: bool = False) -> dict[str, 
     return out
 
 
+def with_border_gears(series: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The gear series with values on the membership borders, below the first and above the last center."""
+    gear = series["gear"].copy()
+    gear[::17] += 0.5
+    gear[::29] = -1.0
+    gear[::31] = 9.0
+    gear[::37] = 2.49
+    return {**series, "gear": gear}
+
+
 def random_params(vm, seed: int = 1) -> dict[str, np.ndarray]:
     """Non-trivial parameter values respecting the sign constraints; the residual is active."""
     rng = np.random.default_rng(seed)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, SCALES, random_params, random_series
+from conftest import REPO, SCALES, random_params, random_series, with_border_gears
 from phvehicle.models import export, fused
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.spec import load_spec
@@ -32,13 +32,7 @@ def _vehicle():
 
 
 def _windows(vm, n=1500):
-    series = random_series(n, seed=5, alt_window="alt" in vm.windows)
-    gear = series["gear"].copy()
-    gear[::17] += 0.5  # on the membership borders
-    gear[::29] = -1.0  # below the first center
-    gear[::31] = 9.0  # above the last
-    gear[::37] = 2.49
-    series["gear"] = gear
+    series = with_border_gears(random_series(n, seed=5, alt_window="alt" in vm.windows))
     ends = np.arange(max(vm.windows.values()) + 2, n)
     w = graph_windows(vm, series, ends)
     w.pop("acc", None)

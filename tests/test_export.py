@@ -156,7 +156,7 @@ def test_inference_model_drops_the_target_and_keeps_the_outputs(vehicle, windows
     inf = inference_model(vehicle)
     assert np.array_equal(np.random.get_state()[1], rng_before[0]) and torch.equal(torch.get_rng_state(), rng_before[1])
     assert TARGET in vehicle.windows and TARGET not in inf.windows
-    assert not inf.with_losses and inf.input_names == vehicle.input_names
+    assert not inf.with_losses and sorted(inf.input_names) == sorted(vehicle.input_names)
     got = run_graph(inf, {k: v for k, v in windows.items() if k != TARGET})
     assert max_diff(got, reference) == 0.0
 

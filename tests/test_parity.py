@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import SCALES, random_params, random_series
+from conftest import SCALES, random_params, random_series, with_border_gears
 from phvehicle.models import export, fused
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.spec import load_spec, spec_from_dict
@@ -52,12 +52,7 @@ def case(request, tmp_path_factory):
     series = random_series(n, seed=5, alt_window="alt" in vm.windows)
     if spec.drive.gears == (1,):
         series["gear"] = np.minimum(series["gear"], 1.0)
-    gear = series["gear"].copy()
-    gear[::17] += 0.5  # on the membership borders
-    gear[::29] = -1.0  # below the first center
-    gear[::31] = 9.0  # above the last
-    gear[::37] = 2.49
-    series["gear"] = gear
+    series = with_border_gears(series)
     ends = np.arange(max(vm.windows.values()) + 2, n)
     w = graph_windows(vm, series, ends)
     ref = run_graph(vm, w, float64=True)
