@@ -142,7 +142,9 @@ def test_fit_run_reports_intervals_flags_and_figure(fitted_run):
     assert u["method"]["replicates"] == 200 and u["method"]["block_m"] == 1000.0
     for key in ("road_load_A_N", "road_load_C_N_per_mps2", "c0", "c2", "brake_gain", "b_star", "drive_gain_g3"):
         iv = u["intervals"][key]
-        assert iv["lo"] <= iv["value"] <= iv["hi"] and iv["se"] >= 0, key
+        assert iv["lo"] <= iv["hi"] and iv["se"] >= 0, key
+        if not iv["lo"] <= iv["value"] <= iv["hi"]:  # a percentile interval need not hold the fit: then flagged
+            assert key in u["not_identified"] or key == "b_star", key
     assert u["stage2_residual"].startswith("no interval")
     assert set(u["excitation"]) >= {"speed_distance_share", "command_per_gear", "braking_time_share"}
     assert abs(sum(u["excitation"]["speed_distance_share"]) - 1.0) < 1e-9
@@ -172,6 +174,7 @@ def test_road_load_figure_takes_a_fleet(tmp_path):
 
     points = [RoadLoadPoint(f"car {i}", 120 + 10 * i, 110 + 10 * i, 130 + 10 * i, 0.40, 0.37, 0.43 + 0.1 * i,
                             flagged=i == 2) for i in range(3)]
+    points.append(RoadLoadPoint("skewed", 150.0, 152.0, 170.0, 0.45, 0.46, 0.5))  # estimate outside its interval
     path = write_road_load(points, tmp_path / "fleet.png")
     assert path.stat().st_size > 10000
     with pytest.raises(ValueError):

@@ -60,13 +60,13 @@ def fig_road_load(points: Sequence[RoadLoadPoint]) -> Figure:
                                               label="typical passenger car (coast-down)"))
     for i, p in enumerate(points):
         colour = "tab:orange" if p.flagged else "tab:red"
-        # a percentile interval need not contain the point estimate: bars end at the estimate then
-        xerr = [[max(p.A - p.A_lo, 0.0)], [max(p.A_hi - p.A, 0.0)]]
-        yerr = [[max(p.C - p.C_lo, 0.0)], [max(p.C_hi - p.C, 0.0)]]
-        ax.errorbar([p.A], [p.C], xerr=xerr, yerr=yerr,
-                    fmt="o", ms=4, color=colour, capsize=3, lw=1,
-                    label=("identified, 95 % interval" if not p.flagged else "not identified") if i == 0 or
-                    p.flagged != points[0].flagged else None)
+        # a percentile interval need not contain the estimate (a skewed bootstrap on a short drive):
+        # the bars are drawn from end to end, not as +- errors around the point
+        ax.plot([p.A_lo, p.A_hi], [p.C, p.C], "-", color=colour, lw=1)
+        ax.plot([p.A, p.A], [p.C_lo, p.C_hi], "-", color=colour, lw=1)
+        ax.plot([p.A], [p.C], "o", ms=4, color=colour,
+                label=("identified, 95 % interval" if not p.flagged else "not identified") if i == 0 or
+                p.flagged != points[0].flagged else None)
         if p.A_true is not None and p.C_true is not None:
             ax.plot([p.A_true], [p.C_true], "x", color="black", ms=6, label="truth" if i == 0 else None)
         if len(points) > 1:

@@ -1,7 +1,7 @@
 """'Not identified' flags for the bootstrap intervals, and the drive's excitation beside them (issue 13).
 
-A parameter is not identified when its 95 % interval is wider than WIDTH_FRACTION of its value, or
-reaches its bound. WIDTH_FRACTION = 0.5 (about +-25 %) is wider than the whole typical coast-down range
+A parameter is not identified when its 95 % interval is wider than WIDTH_FRACTION of its value,
+reaches its bound, or does not contain the fit itself (the replicates are skewed away from it). WIDTH_FRACTION = 0.5 (about +-25 %) is wider than the whole typical coast-down range
 of C for passenger cars (0.35-0.50 N/(m/s)^2 is +-18 % about its centre): such a C cannot tell one car
 from another, nor be compared with a coast-down test. The reason names the excitation the parameter
 needs: high speed for C, low speed and stops for A, time in the gear for its gain, braking for the brake.
@@ -84,6 +84,9 @@ def flags(intervals: dict[str, Interval], exc: dict[str, Any],
         span = f"95 % interval {iv.lo:.4g} to {iv.hi:.4g} {iv.unit}"
         if iv.bound is not None and iv.lo <= iv.bound + 1e-12 * max(1.0, abs(iv.value)):
             out[name] = f"{label} not identified: its {span} reaches the bound {iv.bound:g}; {_why(name, exc)}"
+        elif not iv.lo <= iv.value <= iv.hi:
+            out[name] = (f"{label} not identified: the fit {iv.value:.4g} lies outside its own {span} (the "
+                         f"replicates are skewed away from it); {_why(name, exc)}")
         elif iv.hi - iv.lo > width_fraction * abs(iv.value):
             rel = (iv.hi - iv.lo) / abs(iv.value) if iv.value else float("inf")
             out[name] = (f"{label} not identified: its {span} is {rel:.0%} of the value {iv.value:.4g} "
