@@ -74,6 +74,11 @@ class ChannelKind:
     regressors: Callable[[ModelSpec, Mapping[str, np.ndarray], Mapping[str, float]],
                          tuple[list[tuple[str, np.ndarray]], np.ndarray | None]] | None = None
     fold: Callable[[FoldContext], Fold] | None = None  # backbone kinds; the residual folds in `fused`
+    # physical quantities of its parameters for the intervals (training/uncertainty.py): given the spec,
+    # `col(name)` (rows = parameter vectors, e.g. bootstrap replicates) and the scales, a list of
+    # (name, values per row, unit, lower bound or None)
+    quantities: Callable[[ModelSpec, Callable[[str], np.ndarray], Mapping[str, float]],
+                         list[tuple[str, np.ndarray, str, float | None]]] | None = None
     energy: str | None = None  # metrics.json energy key, <energy>_kWh (None: counted as storage)
     truth: str | None = None  # the simulator's ground-truth force column
     tex: str = ""  # force symbol for figures (mathtext, without $)
@@ -178,8 +183,24 @@ def _drive_fold(fc: FoldContext) -> Fold:
     return Fold(cols)
 
 
+def _drive_quantities(spec, col, scales):
+    """The static gain (kernel sum) of each gear."""
+    return [(f"drive_gain_g{g}", col(f"wd_g{g}").sum(axis=1), "m/s^2 per unit normalised command", None)
+            for g in spec.drive.gears]
+
+
 # --------------------------------------------------------------------------------------------------
 # road: a_road = c0 + c1 v~ + c2 v~^2 >= 0, eq. (30)
+
+
+def _road_quantities(spec, col, scales):
+    """Coast-down A [N] = M c0, B = M c1 / v_scale, C = M c2 / v_scale^2, and the coefficients themselves."""
+    coast = {"c0": ("road_load_A_N", "N"), "c1": ("road_load_B_N_per_mps", "N/(m/s)"),
+             "c2": ("road_load_C_N_per_mps2", "N/(m/s)^2")}
+    terms = [t for t in ("c0", "c1", "c2") if t in spec.road.terms]
+    out = [(coast[t][0], spec.mass * col(t)[:, 0] / scales["v_scale"] ** ROAD_POWER[t], coast[t][1], 0.0)
+           for t in terms]
+    return out + [(t, col(t)[:, 0], "m/s^2", 0.0) for t in terms]
 
 
 def _road_windows(spec: ModelSpec) -> dict[str, int]:
@@ -209,6 +230,10 @@ def _brake_windows(spec: ModelSpec) -> dict[str, int]:
 
 def _brake_regressors(spec, w, scales):
     return [("wb", w[spec.brake.input][:, :, 0] / scales["brk_scale"])], None
+
+
+def _brake_quantities(spec, col, scales):
+    return [("brake_gain", col("wb").sum(axis=1), "m/s^2 per unit normalised brake", 0.0)]
 
 
 def _brake_fold(fc: FoldContext) -> Fold:
@@ -242,14 +267,14 @@ for _k in (
                 truth="true_F_grade", tex=r"F_\mathrm{grade}", color="tab:olive"),
     ChannelKind("drive", +1, "a_drive", lambda s: "F_drive", DriveSpec, ch.drive_channel, _drive_columns,
                 regressor_windows=_drive_windows, regressors=_drive_regressors, fold=_drive_fold,
-                energy="drive_supplied", truth="true_F_drive", tex=r"F_\mathrm{drive}", color="tab:purple"),
+                quantities=_drive_quantities, energy="drive_supplied", truth="true_F_drive", tex=r"F_\mathrm{drive}", color="tab:purple"),
     ChannelKind("road", -1, "a_road", lambda s: "F_road", RoadSpec, ch.road_channel, lambda s: {},
                 dissipative=True, regressor_windows=_road_windows, regressors=_road_regressors, fold=_road_fold,
-                energy="road_dissipated", truth="true_F_road", tex=r"F_\mathrm{road}", color="tab:brown"),
+                quantities=_road_quantities, energy="road_dissipated", truth="true_F_road", tex=r"F_\mathrm{road}", color="tab:brown"),
     ChannelKind("brake", -1, "a_brake", lambda s: "F_brake", BrakeSpec, ch.brake_channel,
                 lambda s: {s.brake.input: "brake"}, dissipative=True,
                 regressor_windows=_brake_windows, regressors=_brake_regressors, fold=_brake_fold,
-                energy="brake_dissipated", truth="true_F_brake", tex=r"F_\mathrm{brake}", color="tab:orange"),
+                quantities=_brake_quantities, energy="brake_dissipated", truth="true_F_brake", tex=r"F_\mathrm{brake}", color="tab:orange"),
     ChannelKind("residual", +1, "a_res", lambda s: "F_res", ResidualSpec, ch.residual_channel, _residual_columns,
                 backbone=False, energy="residual", tex=r"F_\mathrm{res}", color="tab:pink", linestyle="--"),
 ):

@@ -37,7 +37,8 @@ def uncertainty_section(m: Mapping[str, Any]) -> list[str]:
         "The stage-2 residual has no interval: it is a bounded correction, not a physical parameter.",
         "", "| quantity | value | SE | 95 % interval | unit | identified |", "|---|---|---|---|---|---|",
     ]
-    for key, iv in u["intervals"].items():
+    # the road load first: A and C are what a coast-down test compares
+    for key, iv in sorted(u["intervals"].items(), key=lambda kv: not kv[0].startswith("road_load")):
         ok = "**no**" if key in flags else ("not flagged" if key.startswith("b_star") else "yes")
         lines.append(f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | {iv['lo']:.4g} to {iv['hi']:.4g} | "
                      f"{iv['unit']} | {ok} |")

@@ -16,6 +16,7 @@ import numpy as np
 
 from phvehicle.datasets.preprocessing import Prepared
 from phvehicle.models.channels import ParamInfo
+from phvehicle.models.registry import present
 from phvehicle.models.spec import ModelSpec
 from phvehicle.training import bootstrap as bs
 from phvehicle.training.regressors import Regression
@@ -72,27 +73,16 @@ def slope_replicates(x: np.ndarray, y: np.ndarray, ends: np.ndarray, s: np.ndarr
     return float(slope(sums.sum(axis=0)[None])[0]), slope(mult @ sums)
 
 
-def quantities(theta: np.ndarray, blocks: dict[str, slice], scales: dict[str, float], mass: float,
-               gears: tuple[int, ...]) -> dict[str, tuple[np.ndarray, str, float | None]]:
-    """Physical quantities of parameter vectors `theta` (rows): name -> (values, unit, lower bound)."""
+def quantities(theta: np.ndarray, blocks: dict[str, slice], spec: ModelSpec,
+               scales: dict[str, float]) -> dict[str, tuple[np.ndarray, str, float | None]]:
+    """Physical quantities of parameter vectors `theta` (rows), as each channel kind of the registry
+    declares them: name -> (values, unit, lower bound)."""
     t = np.atleast_2d(theta)
     col = lambda name: t[:, blocks[name]]  # noqa: E731
     out: dict[str, tuple[np.ndarray, str, float | None]] = {}
-    v2 = scales["v_scale"] ** 2
-    if "c0" in blocks:
-        out["road_load_A_N"] = (mass * col("c0")[:, 0], "N", 0.0)
-    if "c1" in blocks:
-        out["road_load_B_N_per_mps"] = (mass * col("c1")[:, 0] / scales["v_scale"], "N/(m/s)", 0.0)
-    if "c2" in blocks:
-        out["road_load_C_N_per_mps2"] = (mass * col("c2")[:, 0] / v2, "N/(m/s)^2", 0.0)
-    for name in ("c0", "c1", "c2"):
-        if name in blocks:
-            out[name] = (col(name)[:, 0], "m/s^2", 0.0)
-    for g in gears:
-        if f"wd_g{g}" in blocks:
-            out[f"drive_gain_g{g}"] = (col(f"wd_g{g}").sum(axis=1), "m/s^2 per unit normalised command", None)
-    if "wb" in blocks:
-        out["brake_gain"] = (col("wb").sum(axis=1), "m/s^2 per unit normalised brake", 0.0)
+    for k in present(spec):
+        if k.backbone and k.quantities is not None:
+            out.update({name: (x, unit, bound) for name, x, unit, bound in k.quantities(spec, col, scales)})
     return out
 
 
@@ -171,8 +161,8 @@ def stage1_uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, infos:
     point = np.zeros(pieces.rhs.shape[1])
     for name, sl in pieces.blocks.items():
         point[sl] = np.ravel(values[name])
-    reps = quantities(thetas, pieces.blocks, prep.scales, spec.mass, spec.drive.gears)
-    est = quantities(point, pieces.blocks, prep.scales, spec.mass, spec.drive.gears)
+    reps = quantities(thetas, pieces.blocks, spec, prep.scales)
+    est = quantities(point, pieces.blocks, spec, prep.scales)
     out = {name: interval(est[name][0][0], x, unit, bound) for name, (x, unit, bound) in reps.items()}
     if len(trips) == 1:
         out["b_star"] = interval(trips[0].b_star, b_reps[:, 0], "m/s^2")
