@@ -108,10 +108,9 @@ def test_intervals_same_for_same_seed_and_cover_the_estimate(default_fit):
     assert 0.5 * a.se * 2 * 1.96 < a.hi - a.lo < 2.0 * a.se * 2 * 1.96  # percentile width ~ 2 x 1.96 SE
 
 
-@pytest.mark.xfail(strict=True, reason="on main since the per-trip b* (cbc2bf7/8229372) the default drive's b* is "
-                   "-0.0205 m/s^2 (truth +0.0195, before +0.0196): c0 absorbs the offset and C falls to 0.196 "
-                   "(truth 0.428), 75 % wide, so C is flagged; the flag reports the data as preprocessed, "
-                   "the threshold is not tuned. Remove the mark when b* is right again.")
+@pytest.mark.xfail(strict=True, reason="since the fair-benchmark simulator (5e3981b: wind, payload, sensor effects) "
+                   "the default drive's C comes out 0.196 in 0.120-0.266 N/(m/s)^2 (truth 0.420, outside): C is "
+                   "flagged, and rightly so; the threshold is not tuned. Remove the mark when C is identified again.")
 def test_default_drive_flags_nothing(default_fit):
     u, exc = default_fit.u, default_fit.exc
     assert identifiability.flags(u.intervals, exc) == {}
