@@ -5,7 +5,7 @@ Reports wall time, speedup, per-vehicle overhead against a plain fit, and the pe
 worker process tree (the worker plus any in-fit children), sampled every 0.25 s with psutil.
 
     PYTHONPATH=. PHVEHICLE_THREADS=1 .venv/bin/python benchmarks/fleet_scaling.py --vehicles 8 \
-        --configs 1:off 2:off 1:on 2:on --plain-fit --out /tmp/fleet_bench
+        --configs 1:off 2:off --plain-fit 4 --out /tmp/fleet_bench
 """
 
 from __future__ import annotations
@@ -49,9 +49,9 @@ class TreeMemory(threading.Thread):
             time.sleep(0.25)
 
 
-def plain_fits(folder: Path, out: Path) -> list[float]:
+def plain_fits(folder: Path, out: Path, n: int) -> list[float]:
     walls = []
-    for v in sorted(p for p in folder.iterdir() if p.is_dir()):
+    for v in sorted(p for p in folder.iterdir() if p.is_dir())[:n]:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "phvehicle.cli", "fit", str(v), "--out", str(out / v.name), "--quiet",
                         "--force"], check=True, stdout=subprocess.DEVNULL)
@@ -64,7 +64,8 @@ def main() -> None:
     ap.add_argument("--vehicles", type=int, default=8)
     ap.add_argument("--minutes", type=float, default=3.0, help="minutes per trip (2 trips per vehicle)")
     ap.add_argument("--configs", nargs="+", default=["1:off", "2:off"], help="WORKERS:on|off (in-fit children)")
-    ap.add_argument("--plain-fit", action="store_true", help="also time sequential `phvehicle fit` per vehicle")
+    ap.add_argument("--plain-fit", type=int, default=0, metavar="N",
+                    help="also time sequential `phvehicle fit` on the first N vehicles")
     ap.add_argument("--out", type=Path, default=Path("/tmp/fleet_bench"))
     args = ap.parse_args()
     data = args.out / f"data-{args.vehicles}x2x{args.minutes:g}min"
@@ -93,7 +94,7 @@ def main() -> None:
         }
         print(conf, json.dumps(results["runs"][conf]), flush=True)
     if args.plain_fit:
-        walls = plain_fits(data, args.out / "plain")
+        walls = plain_fits(data, args.out / "plain", args.plain_fit)
         results["plain_fit_s"] = walls
         print("plain fit", sum(walls), walls, flush=True)
     runs, n = results["runs"], args.vehicles
@@ -102,11 +103,12 @@ def main() -> None:
         for conf, r in runs.items():
             r["speedup_vs_1:off"] = base / r["wall_s"]
     if args.plain_fit:
-        total = sum(results["plain_fit_s"])
+        per = sum(results["plain_fit_s"]) / len(results["plain_fit_s"])  # mean plain `fit` wall per vehicle
+        results["plain_fit_mean_s"] = per
         for conf, r in runs.items():
             w = int(conf.split(":")[0])
-            r["overhead_per_vehicle_s"] = (r["wall_s"] * w - total) / n  # worker-seconds beyond plain fits
-            r["speedup_vs_plain_fit"] = total / r["wall_s"]
+            r["overhead_per_vehicle_s"] = r["wall_s"] * w / n - per  # worker-seconds per vehicle beyond a plain fit
+            r["speedup_vs_plain_fit"] = per * n / r["wall_s"]
     (args.out / "fleet_scaling.json").write_text(json.dumps(results, indent=2))
     print(json.dumps(results, indent=2))
 

@@ -10,6 +10,13 @@ def _f(x: Any, fmt: str) -> str:
     return "n/a" if x is None or x != x else format(x, fmt)
 
 
+def _iv(row: dict[str, Any], key: str, interval: str, fmt: str) -> str:
+    """The value with its 95 % interval where the run has one."""
+    lo, hi = row.get(f"{interval}_lo"), row.get(f"{interval}_hi")
+    text = _f(row.get(key), fmt)
+    return text if lo is None or hi is None else f"{text} [{format(lo, fmt)}, {format(hi, fmt)}]"
+
+
 def render_fleet(rows: list[dict[str, Any]], trips: list[dict[str, Any]], outliers: dict[str, list[str]],
                  figures: dict[str, str], info: dict[str, Any]) -> str:
     ok = sum(r["status"] == "ok" for r in rows)
@@ -17,14 +24,14 @@ def render_fleet(rows: list[dict[str, Any]], trips: list[dict[str, Any]], outlie
              f"Input `{info['source']}`; engine {info['engine']}; {info['seconds']:.0f} s wall. "
              "Each vehicle's run folder is `vehicles/<vehicle>/` (the same as `phvehicle fit` writes); "
              "columns are explained in docs/fleet.md.", "",
-             "| vehicle | trips | km | status | A [N] | C [N/(m/s)^2] | RMSE proposed | structured FIR | black box |",
+             "| vehicle | trips | km | status | A [N] (95 % interval) | C [N/(m/s)^2] | RMSE proposed | structured FIR | black box |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["status"] != "ok":
             lines.append(f"| {r['vehicle']} | {r['trips']} | | **{r['status']}**: {r['error']} | | | | | |")
             continue
-        lines.append(f"| {r['vehicle']} | {r['trips']} | {r['km']:.1f} | ok | {_f(r.get('A_N'), '.0f')} | "
-                     f"{_f(r.get('C_N_per_mps2'), '.3f')} | {_f(r.get('rmse_proposed'), '.4f')} | "
+        lines.append(f"| {r['vehicle']} | {r['trips']} | {r['km']:.1f} | ok | {_iv(r, 'A_N', 'road_load_A_N', '.0f')} | "
+                     f"{_iv(r, 'C_N_per_mps2', 'road_load_C_N_per_mps2', '.3f')} | {_f(r.get('rmse_proposed'), '.4f')} | "
                      f"{_f(r.get('rmse_structured_fir'), '.4f')} | {_f(r.get('rmse_blackbox'), '.4f')} |")
     if "road_load" in figures:
         lines += ["", "## Road load against the typical coast-down ranges", "",
@@ -37,7 +44,7 @@ def render_fleet(rows: list[dict[str, Any]], trips: list[dict[str, Any]], outlie
     else:
         lines.append("No vehicle stands out (road load within 30 % of the fleet median and within the typical "
                      "ranges, RMSE below 1.5x the median)." if ok >= 3 else
-                     "Fewer than 3 identified vehicles: only the typical ranges are checked, and none is left.")
+                     "Fewer than 3 identified vehicles: only the typical ranges are checked, and no vehicle is outside them.")
     lines += ["", "## Payload per trip", ""]
     if "payload" in figures:
         lines += [f"![payload]({figures['payload']})", ""]
