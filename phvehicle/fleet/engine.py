@@ -48,6 +48,7 @@ def fleet_client(workers: int, scheduler: str | None, children: bool) -> Iterato
         except (OSError, TimeoutError) as exc:
             raise FleetError(f"--scheduler {scheduler}: cannot connect ({' '.join(str(exc).split())})") from None
         try:
+            check_workers(client, scheduler)
             yield client
         finally:
             client.close()
@@ -65,6 +66,35 @@ def fleet_client(workers: int, scheduler: str | None, children: bool) -> Iterato
                 client.close()
         finally:
             cluster.close()
+
+
+def _worker_version() -> str:
+    """Runs on a worker: the phvehicle it imports (as its user installed it)."""
+    import phvehicle
+
+    return phvehicle.__version__
+
+
+def check_workers(client: Any, scheduler: str, wait_s: float = 60.0) -> None:
+    """An external cluster has workers, and each imports the client's phvehicle version."""
+    import phvehicle
+
+    try:
+        client.wait_for_workers(1, timeout=wait_s)
+    except TimeoutError:
+        raise FleetError(f"--scheduler {scheduler}: no worker joined within {wait_s:.0f} s; start `dask worker "
+                         f"{scheduler} --nthreads 1` on the worker machines") from None
+    try:
+        versions = client.run(_worker_version, on_error="return")
+    except Exception as exc:  # noqa: BLE001
+        raise FleetError(f"--scheduler {scheduler}: cannot ask the workers for their phvehicle ({exc})") from None
+    for worker, v in sorted(versions.items()):
+        if isinstance(v, BaseException):
+            raise FleetError(f"worker {worker}: cannot import phvehicle ({type(v).__name__}: {v}); install it on every "
+                             "worker as docs/fleet.md says")
+        if v != phvehicle.__version__:
+            raise FleetError(f"worker {worker}: phvehicle {v}, the client has {phvehicle.__version__}; install the "
+                             "same version on every worker")
 
 
 def run_tasks(client: Any, jobs: list[VehicleJob], progress: FleetProgress,
