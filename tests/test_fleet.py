@@ -233,3 +233,35 @@ def test_external_cluster_by_address(fleet_dir, folder_run, tmp_path):
     a, b = _comparable(tmp_path / "ext" / "vehicles" / "car_a"), _comparable(folder_out / "vehicles" / "car_a")
     a["data"].pop("file"), b["data"].pop("file")
     assert a == b
+
+
+@pytest.mark.parametrize("text, message", [
+    ("vehicle,path,mass\ncar,a.csv,1500\n", "manifest line 1: unknown column(s) mass"),
+    ("vehicle\ncar\n", "manifest line 1: missing column(s) path"),
+    ("vehicle,path\n\ncar/1,a.csv\n", "manifest line 3, column 'vehicle': vehicle name 'car/1'"),
+    ("vehicle,path,mass_kg\ncar,a.csv,1500\ncar,b.csv,1600\n", "manifest line 3, column 'mass_kg': '1600' differs from '1500' on line 2"),
+    ("vehicle,path,mass_kg\ncar,a.csv,-3\n", "manifest line 2, column 'mass_kg': '-3' is not a mass"),
+    ("vehicle,path,reference\ncar,a.csv,maybe\n", "manifest line 2, column 'reference': 'maybe'"),
+    ("vehicle,path\ncar,\n", "manifest line 2, column 'path': empty"),
+    ("vehicle,path\n", "manifest has a header but no trip rows"),
+])
+def test_bad_manifest_is_one_line_exit_2(tmp_path, capsys, text, message):
+    from phvehicle.cli import main
+
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(text)
+    assert main(["fleet", str(manifest), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(manifest) in err and message in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_manifest_paths_are_relative_to_the_manifest(tmp_path):
+    from phvehicle.fleet.inputs import read_inputs
+
+    (tmp_path / "m.csv").write_text('vehicle,path,columns,reference\nvan,trips/t1.csv,"vel=Speed,brk=none",1\n'
+                                    "van,/abs/t2.csv,,0\ncar,c.csv,,\n")
+    van, car = read_inputs(tmp_path / "m.csv")
+    assert [t.path for t in van.trips] == [tmp_path / "trips/t1.csv", Path("/abs/t2.csv")]
+    assert [t.reference for t in van.trips] == [True, False] and van.columns == "vel=Speed,brk=none"
+    assert car.name == "car" and car.mass_kg is None
