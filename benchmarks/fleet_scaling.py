@@ -89,6 +89,7 @@ def main() -> None:
             "wall_s": wall, "ok": len(ok), "failed": len(s.rows) - len(ok),
             "mean_fit_s": sum(r["fit_seconds"] for r in ok) / max(1, len(ok)),
             "mean_task_s": sum(r["task_seconds"] for r in ok) / max(1, len(ok)),
+            "mean_task_cpu_s": sum(r.get("task_cpu_seconds", 0.0) for r in ok) / max(1, len(ok)),
             "peak_worker_rss_MB": sorted(round(v / 2**20) for v in mem.peak.values()),
             "load_after": os.getloadavg(),
         }

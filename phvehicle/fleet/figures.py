@@ -26,7 +26,7 @@ def road_load_figure(rows: list[dict[str, Any]], metrics: dict[str, dict[str, An
 
 
 def payload_figure(trips: list[dict[str, Any]], path: Path) -> Path | None:
-    """Delta m per trip with its standard deviation, one colour per vehicle."""
+    """Delta m per trip with its 95 % interval, one colour per vehicle."""
     pts = [t for t in trips if t.get("payload_kg") is not None and np.isfinite(t["payload_kg"])]
     if not pts:
         return None
@@ -42,11 +42,13 @@ def _payload(pts: list[dict[str, Any]]) -> Any:
     x = np.arange(len(pts))
     for i, t in enumerate(pts):
         c = colours[vehicles.index(t["vehicle"]) % len(colours)]
-        ax.errorbar(i, t["payload_kg"], yerr=t.get("payload_sd_kg") or 0.0, fmt="s" if t.get("reference") else "o",
+        lo, hi = t.get("payload_lo_kg"), t.get("payload_hi_kg")
+        err = [[t["payload_kg"] - lo], [hi - t["payload_kg"]]] if lo is not None and hi is not None else None
+        ax.errorbar(i, t["payload_kg"], yerr=err, fmt="s" if t.get("reference") else "o",
                     color=c, capsize=3)
     ax.axhline(0.0, color="0.5", lw=0.8)
     ax.set_xticks(x, [f"{t['vehicle']}\n{Path(t['file']).stem}" for t in pts], rotation=60, fontsize=7, ha="right")
-    ax.set_ylabel("payload $\\Delta m$ [kg] (± 1 sd)")
+    ax.set_ylabel("payload $\\Delta m$ [kg] (95 % interval)")
     ax.set_title("Payload per trip from the drive gain (squares: reference trips)")
     ax.grid(alpha=0.3, axis="y")
     return fig

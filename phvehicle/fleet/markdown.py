@@ -51,11 +51,12 @@ def render_fleet(rows: list[dict[str, Any]], trips: list[dict[str, Any]], outlie
     if trips:
         refs = sorted({t["payload_reference"] for t in trips if t.get("payload_reference")})
         lines += [f"Reference: {'; '.join(refs)}.", "",
-                  "| vehicle | trip | km | b* [m/s^2] | payload [kg] | RMSE val | outside training range |",
+                  "| vehicle | trip | km | b* [m/s^2] | payload [kg] (95 % interval) | RMSE val | outside training range |",
                   "|---|---|---|---|---|---|---|"]
         for t in trips:
             lines.append(f"| {t['vehicle']} | {Path(t['file']).name}{' (ref)' if t.get('reference') else ''} | "
-                         f"{t['km']:.1f} | {_f(t.get('b_star'), '.4f')} | {_f(t.get('payload_kg'), '.0f')} ± "
-                         f"{_f(t.get('payload_sd_kg'), '.0f')} | {_f(t.get('rmse_val'), '.4f')} | "
+                         f"{t['km']:.1f} | {_f(t.get('b_star'), '.4f')} | {_f(t.get('payload_kg'), '.0f')} "
+                         f"[{_f(t.get('payload_lo_kg'), '.0f')}, {_f(t.get('payload_hi_kg'), '.0f')}] | "
+                         f"{_f(t.get('rmse_val'), '.4f')} | "
                          f"{_f(t.get('outside_training_range'), '.1%')} |")
     return "\n".join(lines) + "\n"

@@ -9,8 +9,9 @@ grade term g h'(s) and the rolling part c0 (a force proportional to M) stay. Per
 
 by least squares over the trip's moving windows, beta_k absorbing the trip's accelerometer bias. Then
 Delta m_k = M_ref (gamma_ref / gamma_k - 1), gamma_ref the mean gain of the reference trips (driven at the
-nominal mass M_ref) or, without reference trips, 1 (the pooled fit's mass). The uncertainty is a block
-jackknife over 30 s blocks (the windows overlap and the errors are correlated in time).
+nominal mass M_ref) or, without reference trips, 1 (the pooled fit's mass). The uncertainty is the
+stage-1 bootstrap's: circular blocks of road distance (`uncertainty.slope_replicates`), mapped through
+`uncertainty.payload_samples` replicate by replicate.
 """
 
 from __future__ import annotations
@@ -21,61 +22,52 @@ from typing import Mapping
 import numpy as np
 
 from phvehicle.models.registry import kinds
+from phvehicle.training.uncertainty import interval, payload_samples, slope_replicates
 
-BLOCK_WINDOWS = 600  # 30 s at 20 Hz: longer than the 1.25 s windows and the error's correlation time
-MAX_BLOCKS = 20
+MIN_WINDOWS = 120  # 6 s of driving
 
 
 @dataclass(frozen=True)
 class TripGain:
     gain: float  # gamma_k = M_fit / M_k
-    gain_sd: float
+    replicates: np.ndarray  # its block-bootstrap replicates
     windows: int
 
 
-def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, c0: float) -> TripGain:
-    """gamma_k and its jackknife standard deviation from one trip's windows (`outputs` of the graph)."""
-    sign = {k.name: float(k.sign) for k in kinds()}  # as the channels enter eq. (18)
-    output = {k.name: k.output for k in kinds()}
+def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, ends: np.ndarray, s: np.ndarray, c0: float,
+              block_m: float, replicates: int, seed: int) -> TripGain:
+    """gamma_k and its replicates from one trip's windows (`outputs` of the graph at `ends`)."""
+    sign = balance_signs()
     zeros = np.zeros_like(target)
     part = lambda name: np.asarray(outputs.get(output[name], zeros), dtype=np.float64)  # noqa: E731
     aero = part("road") - c0
     scaled = sign["drive"] * part("drive") + sign["brake"] * part("brake") + sign["road"] * aero
     fixed = sign["grade"] * part("grade") + sign["road"] * c0 + sign["residual"] * part("residual")
     y = np.asarray(target, dtype=np.float64) - fixed
-    n = y.size
-    if n < 2 * BLOCK_WINDOWS // 10 or not np.any(scaled):
-        return TripGain(float("nan"), float("nan"), int(n))
-    gain = _slope(scaled, y)
-    blocks = int(np.clip(n // BLOCK_WINDOWS, 2, MAX_BLOCKS))
-    parts = np.array_split(np.arange(n), blocks)
-    leave = np.array([_slope(np.delete(scaled, p), np.delete(y, p)) for p in parts])
-    sd = float(np.sqrt((blocks - 1) / blocks * np.sum((leave - leave.mean()) ** 2)))
-    return TripGain(gain, sd, int(n))
+    if y.size < MIN_WINDOWS or np.ptp(scaled) == 0:
+        return TripGain(float("nan"), np.full(replicates, np.nan), int(y.size))
+    gain, reps = slope_replicates(scaled, y, ends, s, block_m=block_m, replicates=replicates, seed=seed)
+    return TripGain(gain, reps, int(y.size))
 
 
-def _slope(x: np.ndarray, y: np.ndarray) -> float:
-    """Least-squares slope of y = gamma x + beta."""
-    xc, yc = x - x.mean(), y - y.mean()
-    den = float(np.dot(xc, xc))
-    return float(np.dot(xc, yc) / den) if den > 0 else float("nan")
-
-
-def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float) -> tuple[list[float], list[float], str]:
-    """Delta m_k [kg] and its standard deviation per trip, and the reference used (docs/fleet.md)."""
-    g = np.array([t.gain for t in gains])
-    sd = np.array([t.gain_sd for t in gains])
-    ref = np.array(reference, dtype=bool) & np.isfinite(g)
-    if ref.any():
-        w = 1.0 / np.maximum(sd[ref], 1e-12) ** 2
-        g_ref = float(np.sum(w * g[ref]) / np.sum(w))
-        sd_ref = float(np.sqrt(1.0 / np.sum(w))) if ref.sum() > 1 else 0.0  # one reference trip: Delta m = 0 there
-        label = f"reference trips ({int(ref.sum())}) at the nominal mass {mass_kg:g} kg"
+def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float) -> tuple[list[dict], str]:
+    """Delta m_k [kg] with its standard error and 95 % interval per trip, and the reference used."""
+    ref = [i for i, (g, r) in enumerate(zip(gains, reference)) if r and np.isfinite(g.gain)]
+    if ref:
+        var = np.array([np.var(gains[i].replicates, ddof=1) for i in ref])
+        w = 1.0 / np.maximum(var, 1e-18)
+        g_ref = float(np.sum(w * [gains[i].gain for i in ref]) / np.sum(w))
+        rep_ref = np.sum(w[:, None] * np.stack([gains[i].replicates for i in ref]), axis=0) / np.sum(w)
+        label = f"reference trips ({len(ref)}) at the nominal mass {mass_kg:g} kg"
     else:
-        g_ref, sd_ref = 1.0, 0.0
+        g_ref, rep_ref = 1.0, 1.0
         label = f"the pooled fit's mass (nominal {mass_kg:g} kg, the mean mass over the training distance)"
-    dm = mass_kg * (g_ref / g - 1.0)
-    dm_sd = mass_kg * np.sqrt((g_ref * sd / g ** 2) ** 2 + (sd_ref / g) ** 2)
-    if ref.sum() == 1:  # the single reference trip defines the zero: its own gain noise is in every other trip
-        dm_sd = np.where(ref, 0.0, mass_kg * np.sqrt((g_ref * sd / g ** 2) ** 2 + (sd[ref][0] / g) ** 2))
-    return dm.tolist(), dm_sd.tolist(), label
+    out = []
+    for g in gains:
+        if not np.isfinite(g.gain):
+            out.append({"payload_kg": None, "payload_se_kg": None, "payload_lo_kg": None, "payload_hi_kg": None})
+            continue
+        iv = interval(float(payload_samples(g.gain / g_ref, mass_kg)), payload_samples(g.replicates / rep_ref, mass_kg),
+                      "kg")
+        out.append({"payload_kg": iv.value, "payload_se_kg": iv.se, "payload_lo_kg": iv.lo, "payload_hi_kg": iv.hi})
+    return out, label

@@ -84,10 +84,10 @@ def run_vehicle(job: VehicleJob) -> dict[str, Any]:
     """Identify one vehicle; bad data gives status "error" with the one-line reason (never raises for it)."""
     from phvehicle.fleet.rows import error_row
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     name = job.vehicle.name
     try:
-        return _identify(job, t0)
+        return _identify(job, t0, c0)
     except (ValueError, OSError) as exc:  # DataError, RunError, spec errors: the vehicle's bad input
         return {"row": error_row(name, len(job.vehicle.trips), _one_line(exc)), "trips": []}
     except Exception as exc:  # noqa: BLE001 (an internal error stays this vehicle's; the fleet goes on)
@@ -95,7 +95,7 @@ def run_vehicle(job: VehicleJob) -> dict[str, Any]:
                 "trips": []}
 
 
-def _identify(job: VehicleJob, t0: float) -> dict[str, Any]:
+def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     import torch
 
     from phvehicle.atomic import write_text_atomic
@@ -133,6 +133,7 @@ def _identify(job: VehicleJob, t0: float) -> dict[str, Any]:
     fit_into_run(drive, spec, spec_path, job.config, run_folder(job.out, v.name), force=job.force,
                  blackbox=job.blackbox, parallel=children, t_start=t0, before_publish=rows)
     out["row"]["task_seconds"] = time.perf_counter() - t0
+    out["row"]["task_cpu_seconds"] = time.process_time() - c0  # the worker process's CPU: load-independent
     return out
 
 

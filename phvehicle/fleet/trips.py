@@ -11,6 +11,7 @@ from phvehicle.datasets.windows import valid_ends
 from phvehicle.fleet.loading import TripRange
 from phvehicle.fleet.payload import TripGain, payloads, trip_gain
 from phvehicle.report import evaluation as ev
+from phvehicle.training.bootstrap import DEFAULT_REPLICATES
 from phvehicle.training.pipeline import FitResult
 
 
@@ -33,7 +34,9 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
         pick = (ends >= t.start) & (ends < t.stop)
         sub = {k: np.asarray(x)[pick] for k, x in out.items()}
         e = ends[pick]
-        gains.append(trip_gain(sub, prep.acc_bar[e], c0))
+        cfg = result.config
+        gains.append(trip_gain(sub, prep.acc_bar[e], e, prep.s, c0, cfg.bootstrap_block_m,
+                               cfg.bootstrap_replicates or DEFAULT_REPLICATES, cfg.seed))
         val = prep.splits.val[e]
         rows.append({
             "vehicle": vehicle,
@@ -47,8 +50,13 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
             "rmse_all": ev.rmse(sub["a_hat"], prep.acc_bar[e]),
             "outside_training_range": float(outside[pick].mean()) if outside is not None and pick.any() else None,
         })
-    dm, dm_sd, label = payloads(gains, [t.reference for t in trips], result.spec.mass)
-    for row, g, d, s in zip(rows, gains, dm, dm_sd):
-        row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_sd": g.gain_sd, "payload_kg": d,
-                    "payload_sd_kg": s, "payload_reference": label})
+    dm, label = payloads(gains, [t.reference for t in trips], result.spec.mass)
+    for row, g, d in zip(rows, gains, dm):
+        row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_se": _se(g.replicates), **d,
+                    "payload_reference": label})
     return rows
+
+
+def _se(replicates: np.ndarray) -> float | None:
+    r = replicates[np.isfinite(replicates)]
+    return float(np.std(r, ddof=1)) if r.size > 1 else None
