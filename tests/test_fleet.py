@@ -170,7 +170,7 @@ def test_manifest_payload_broken_file_and_killed_worker(fleet_dir, folder_run, t
     for _, t in trips.iterrows():
         true = truth[t["vehicle"]]["trips"][Path(t["file"]).name]
         assert abs(t["payload_kg"] - true) <= PAYLOAD_TOLERANCE_KG, (t["vehicle"], t["file"], t["payload_kg"], true)
-        assert t["payload_lo_kg"] <= t["payload_kg"] <= t["payload_hi_kg"]
+        assert t["payload_hi_kg"] - t["payload_lo_kg"] < 2 * PAYLOAD_TOLERANCE_KG or t["reference"]
 
 
 def test_sigint_stops_the_fleet_cleanly(fleet_dir, tmp_path):

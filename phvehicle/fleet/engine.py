@@ -8,6 +8,7 @@ import logging
 import os
 import time
 import uuid
+import warnings
 from typing import Any, Callable, Iterator
 
 from phvehicle.fleet.progress import FleetProgress
@@ -55,7 +56,9 @@ def fleet_client(workers: int, scheduler: str | None, children: bool) -> Iterato
         return
     settings = {"distributed.worker.daemon": not children,
                 "distributed.scheduler.worker-saturation": 1.0}  # a worker holds only the task it runs
-    with dask.config.set(settings):
+    with dask.config.set(settings), warnings.catch_warnings():
+        # the scheduler's HTTP routes move to a free port when 8787 is taken; nothing to tell the user
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address=None, silence_logs=logging.CRITICAL)
         try:

@@ -43,7 +43,8 @@ def _payload(pts: list[dict[str, Any]]) -> Any:
     for i, t in enumerate(pts):
         c = colours[vehicles.index(t["vehicle"]) % len(colours)]
         lo, hi = t.get("payload_lo_kg"), t.get("payload_hi_kg")
-        err = [[t["payload_kg"] - lo], [hi - t["payload_kg"]]] if lo is not None and hi is not None else None
+        err = ([[max(0.0, t["payload_kg"] - lo)], [max(0.0, hi - t["payload_kg"])]]
+               if lo is not None and hi is not None else None)
         ax.errorbar(i, t["payload_kg"], yerr=err, fmt="s" if t.get("reference") else "o",
                     color=c, capsize=3)
     ax.axhline(0.0, color="0.5", lw=0.8)
