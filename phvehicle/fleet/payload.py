@@ -37,7 +37,8 @@ class TripGain:
 def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, ends: np.ndarray, s: np.ndarray, c0: float,
               block_m: float, replicates: int, seed: int) -> TripGain:
     """gamma_k and its replicates from one trip's windows (`outputs` of the graph at `ends`)."""
-    sign = balance_signs()
+    sign = {k.name: float(k.sign) for k in kinds()}  # as the channels enter eq. (18)
+    output = {k.name: k.output for k in kinds()}
     zeros = np.zeros_like(target)
     part = lambda name: np.asarray(outputs.get(output[name], zeros), dtype=np.float64)  # noqa: E731
     aero = part("road") - c0
