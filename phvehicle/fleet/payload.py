@@ -9,7 +9,7 @@ grade term g h'(s) and the rolling part c0 (a force proportional to M) stay. Per
 
 by least squares over the trip's moving windows, beta_k absorbing the trip's accelerometer bias. Then
 Delta m_k = M_ref (gamma_ref / gamma_k - 1), gamma_ref the mean gain of the reference trips (driven at the
-nominal mass M_ref) or, without reference trips, 1 (the pooled fit's mass). The uncertainty is the
+nominal mass M_ref) or, without reference trips, the distance-weighted mean gain of all trips. The uncertainty is the
 stage-1 bootstrap's: circular blocks of road distance (`uncertainty.slope_replicates`), mapped through
 `uncertainty.payload_samples` replicate by replicate.
 """
@@ -51,8 +51,10 @@ def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, ends: np.nd
     return TripGain(gain, reps, int(y.size))
 
 
-def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float) -> tuple[list[dict], str]:
-    """Delta m_k [kg] with its standard error and 95 % interval per trip, and the reference used."""
+def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float,
+             weights: list[float]) -> tuple[list[dict], str]:
+    """Delta m_k [kg] with its standard error and 95 % interval per trip, and the reference used
+    (`weights`: the trips' distances, for the mean trip when no trip is a reference)."""
     ref = [i for i, (g, r) in enumerate(zip(gains, reference)) if r and np.isfinite(g.gain)]
     if ref:
         var = np.array([np.var(gains[i].replicates, ddof=1) for i in ref])
@@ -60,9 +62,12 @@ def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float) -> tu
         g_ref = float(np.sum(w * [gains[i].gain for i in ref]) / np.sum(w))
         rep_ref = np.sum(w[:, None] * np.stack([gains[i].replicates for i in ref]), axis=0) / np.sum(w)
         label = f"reference trips ({len(ref)}) at the nominal mass {mass_kg:g} kg"
-    else:
-        g_ref, rep_ref = 1.0, 1.0
-        label = f"the pooled fit's mass (nominal {mass_kg:g} kg, the mean mass over the training distance)"
+    else:  # the vehicle's mean trip: the trips' Delta m average to zero, a bias common to all gains cancels
+        use = [i for i, g in enumerate(gains) if np.isfinite(g.gain)]
+        w = np.array([float(weights[i]) for i in use]) if use else np.ones(0)
+        g_ref = float(np.sum(w * [gains[i].gain for i in use]) / np.sum(w)) if use else 1.0
+        rep_ref = (np.sum(w[:, None] * np.stack([gains[i].replicates for i in use]), axis=0) / np.sum(w)) if use else 1.0
+        label = f"the vehicle's distance-weighted mean trip (no reference trips; nominal {mass_kg:g} kg)"
     out = []
     for g in gains:
         if not np.isfinite(g.gain):

@@ -50,7 +50,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
             "rmse_all": ev.rmse(sub["a_hat"], prep.acc_bar[e]),
             "outside_training_range": float(outside[pick].mean()) if outside is not None and pick.any() else None,
         })
-    dm, label = payloads(gains, [t.reference for t in trips], result.spec.mass)
+    dm, label = payloads(gains, [t.reference for t in trips], result.spec.mass, [r["km"] for r in rows])
     for row, g, d in zip(rows, gains, dm):
         row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_se": _se(g.replicates), **d,
                     "payload_reference": label})
