@@ -66,6 +66,9 @@ def _training_options(p: argparse.ArgumentParser) -> None:
     from phvehicle.training.config import STAGE1_SOLVERS, TrainConfig
 
     p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
+    p.add_argument("--acc-lag", default=TrainConfig.acc_lag, metavar="auto|off|SECONDS",
+                   help="delay of the acceleration behind dv/dt: estimated and removed when >= 2 samples (auto, "
+                        "default), kept (off), or given in seconds; evaluate and predict reuse the run's")
     p.add_argument("--stage1", choices=list(STAGE1_SOLVERS), default=TrainConfig.stage1,
                    help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
                         "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
@@ -81,7 +84,7 @@ def _train_config(args: argparse.Namespace) -> Any:
     from phvehicle.training.config import TrainConfig
 
     return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
-                       bootstrap_block_m=1000.0 * args.block_km, split=getattr(args, "split", "auto"),
+                       bootstrap_block_m=1000.0 * args.block_km, acc_lag=args.acc_lag, split=getattr(args, "split", "auto"),
                        acc_frame=getattr(args, "acc_frame", "auto"))
 
 

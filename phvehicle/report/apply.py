@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from phvehicle.datasets.alignment import shift_acc
 from phvehicle.datasets.preprocessing import prepare
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
@@ -21,6 +22,7 @@ from phvehicle.report.run import write_text
 
 
 def _prepared(run: LoadedRun, drive: Drive):
+    drive = shift_acc(drive, int(run.state.get("acc_lag_samples", 0)))  # the logger's delay found at fit
     drive = complete_drive(run.spec, drive)
     check_drive(run.spec, drive)
     prep = prepare(drive, run.spec.grade.smoothing_m, b_star=run.b_star,

@@ -218,3 +218,44 @@ def extrapolation_summary(flags: Mapping[str, np.ndarray], n: int) -> dict[str, 
         anyf |= f
     return {"share_outside": float(anyf.mean()) if n else 0.0, "windows_outside": int(anyf.sum()),
             "share_outside_per_input": {k: float(f.mean()) if n else 0.0 for k, f in flags.items()}}
+
+
+MIN_SEPARATING_WINDOWS = 100  # moving training windows that must separate A from a command offset
+
+
+def road_load_identifiability(values: Mapping[str, np.ndarray], prep: Prepared, train_ends: np.ndarray,
+                              gears: tuple[int, ...], mass: float, gear_windows: Mapping[int, int]) -> dict[str, Any] | None:
+    """Can the data separate A = M c0 from an offset delta in the driveline command?
+
+    An offset enters every drive kernel as (sum of its taps) * delta / trq_scale: with one kernel that is a
+    constant, exactly collinear with c0, so A absorbs M * gain * delta. Moving windows in neutral (gear 0,
+    zero drive force whatever the command) or two identified gears (different gains) separate them.
+    """
+    if "c0" not in values:
+        return None
+    series = prep.series()
+    kernels = [g for g in gears if f"wd_g{g}" in values]
+    if not kernels or "trq" not in series:
+        return {"identified": True, "reason": "no drive channel: nothing to confound A with"}
+    gains = {g: float(np.sum(values[f"wd_g{g}"])) / prep.scales["trq_scale"] for g in kernels}
+    neutral = int(np.sum(np.rint(series["gear"][train_ends]) == 0)) if "gear" in series else 0
+    fitted = [g for g in kernels if gear_windows.get(g, 0) >= MIN_SEPARATING_WINDOWS]
+    per_unit = {str(g): mass * k for g, k in gains.items()}  # N of A per unit of command offset
+    A = float(mass * np.ravel(values["c0"])[0])
+    main = max(fitted or kernels, key=lambda g: gear_windows.get(g, 0))
+    trq = series["trq"][prep.splits.train]
+    identified = neutral >= MIN_SEPARATING_WINDOWS or len(fitted) >= 2
+    standstill = np.abs(series["vel"][prep.splits.train]) < 0.1
+    out: dict[str, Any] = {
+        "identified": identified,
+        "neutral_windows": neutral,
+        "A_N_per_unit_command_offset": per_unit,
+        "command_offset_equal_to_A": A / (mass * gains[main]) if gains[main] != 0 else None,
+        "command_rms": float(np.sqrt(np.mean(trq ** 2))) if trq.size else None,
+        "command_median_at_standstill": float(np.median(series["trq"][prep.splits.train][standstill])) if standstill.any() else None,
+    }
+    if not identified:
+        out["reason"] = (f"one drive kernel and {neutral} moving windows in neutral: an offset of the command enters as "
+                         f"a constant, collinear with c0; each unit of offset moves A by {mass * gains[main]:.1f} N "
+                         f"(A = {A:.1f} N equals an offset of {out['command_offset_equal_to_A']:.2f} units)")
+    return out

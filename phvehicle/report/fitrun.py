@@ -37,6 +37,10 @@ def parameters_block(result: FitResult) -> dict[str, Any]:
     out["road_load_C_N_per_mps2"] = C
     if "c1" in v:
         out["road_load_B_N_per_mps"] = float(spec.mass * np.ravel(v["c1"])[0] / result.prep.scales["v_scale"])
+    ident = ev.road_load_identifiability(v, result.prep, result.ends.train, spec.drive.gears if spec.drive.enabled else (),
+                                         spec.mass, result.gear_windows)
+    out["road_load_A_identified"] = None if ident is None else ident["identified"]
+    out["road_load_A_confound"] = ident
     out["drive_kernels"] = {str(g): np.ravel(v[f"wd_g{g}"]).tolist() for g in spec.drive.gears if f"wd_g{g}" in v}
     out["brake_kernel"] = np.ravel(v["wb"]).tolist() if "wb" in v else None
     if "wg" in v:
@@ -95,7 +99,7 @@ def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: 
     with staged_run(out, force) as paths:
         result = fit(drive, spec, cfg, log=say, progress=progress, blackbox=blackbox, parallel=parallel)
         say(f"writing run folder {out}")
-        data = {"file": file_label or drive.source, "format": drive.format, "samples": drive.n,
+        data = {"file": file_label or drive.source, "format": drive.format, "samples": result.prep.drive.n,
                 "distance_km": result.prep.splits.total_km,
                 "fit_end_km": result.prep.splits.fit_end_km, "train_end_km": result.prep.splits.train_end_km,
                 "windows": {"fit": len(result.ends.fit), "monitor": len(result.ends.monitor),
@@ -163,6 +167,9 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     _write_history(result, paths)
     t_report = time.perf_counter() - t0
 
+    params = parameters_block(result)
+    if params["road_load_A_identified"] is False:
+        warnings.append("road load A not identified: " + params["road_load_A_confound"]["reason"])
     timings = dict(result.timings)
     timings.update({"evaluation": t_eval, "export": t_export, "figures": t_report})
     metrics: dict[str, Any] = {
@@ -177,9 +184,10 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         "residual_rejected": result.residual_rejected,
         "rmse_val": rmse_val,
         "rmse_train": rmse_tr,
-        "parameters": parameters_block(result),
+        "parameters": params,
         "diagnostics": diag,
         "extrapolation": extrapolation,
+        "acc_alignment": result.acc_lag.to_dict() if result.acc_lag is not None else None,
         "free_run": free,
         "stage1": stage1_block(result),
         "uncertainty": unc,
@@ -286,5 +294,6 @@ def _write_state(result: FitResult, paths: RunPaths, metrics: dict[str, Any]) ->
         "min_gear_windows": MIN_GEAR_WINDOWS,
         "min_speed_mps": result.config.min_speed_mps,
         "input_ranges": metrics["extrapolation"]["input_ranges"],
+        "acc_lag_samples": result.acc_lag.samples if result.acc_lag is not None and result.acc_lag.applied else 0,
         "data": metrics["data"],
     })

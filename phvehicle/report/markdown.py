@@ -119,7 +119,9 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         "",
         "| parameter | value | typical compact car (coast-down) |",
         "|---|---|---|",
-        f"| road load A = M c0 [N] | {_f(p.get('road_load_A_N'), '.1f')} | {COASTDOWN_A[0]:.0f}-{COASTDOWN_A[1]:.0f} |",
+        f"| road load A = M c0 [N] | {_f(p.get('road_load_A_N'), '.1f')}"
+        f"{' (not identified: confounded with a command offset, see warnings)' if p.get('road_load_A_identified') is False else ''}"
+        f" | {COASTDOWN_A[0]:.0f}-{COASTDOWN_A[1]:.0f} |",
         f"| road load C = M c2 / v_scale^2 [N/(m/s)^2] | {_f(p.get('road_load_C_N_per_mps2'), '.4f')} | {COASTDOWN_C[0]:.2f}-{COASTDOWN_C[1]:.2f} |",
         f"| c0 [m/s^2] | {_f(p.get('c0'), '.5f')} | |",
         f"| c2 [m/s^2] | {_f(p.get('c2'), '.5f')} | |",

@@ -15,6 +15,7 @@ class TrainConfig:
     # "lsq" (eq. 41-42 by scipy lsq_linear) | "huber" | "tukey" (the same, iteratively reweighted,
     # training/robust.py) | "gradient" (nnodely + projected Adam)
     stage1: str = "lsq"
+    acc_lag: str = "auto"  # delay of acc behind dv/dt: "auto" (estimated, removed when >= 2 samples), "off", or seconds
     lambda_fir: float = 3e-5  # ridge weight of eq. (41)
     min_speed_mps: float = 1.0  # samples slower than this are left out of every fit
     # data protocol (docs/data.md): the training/validation split and the accelerometer frame
@@ -52,6 +53,11 @@ class TrainConfig:
         object.__setattr__(self, "split", str(parse_split(self.split)))
         if self.acc_frame not in FRAMES:
             raise ValueError(f"--acc-frame {self.acc_frame!r}: expected one of {', '.join(FRAMES)}")
+        if self.acc_lag not in ("auto", "off"):
+            try:
+                float(self.acc_lag)
+            except ValueError:
+                raise ValueError(f"acc_lag must be 'auto', 'off' or seconds, got {self.acc_lag!r}") from None
         for name in ("max_epochs", "batch", "gradient_epochs", "blackbox_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

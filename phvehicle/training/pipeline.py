@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from phvehicle.datasets.alignment import AccLag, align_acc
 from phvehicle.datasets.preprocessing import Prepared, check_options, prepare
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.windows import valid_ends
@@ -72,6 +73,7 @@ class FitResult:
     monitor_loss_epoch0: float | None = None  # the backbone alone on the monitor segment, a selection candidate
     residual_rejected: bool = False  # epoch 0 won the selection: proposed = structured FIR
     uncertainty: Stage1Uncertainty | None = None  # block-bootstrap intervals of the final stage 1
+    acc_lag: AccLag | None = None  # the delay of acc behind dv/dt, and whether it was removed
 
 
 def protocol_ends(prep: Prepared, history: int, min_speed: float) -> Ends:
@@ -134,6 +136,7 @@ class _Setup:
     gears: dict[int, int]
     timings: dict[str, float]
     notes: list[str]
+    acc_lag: AccLag
 
 
 def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
@@ -142,6 +145,7 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     t0 = time.perf_counter()
     check_options(drive, cfg.split, cfg.acc_frame)
     early = checks.fit_data_checks(drive, cfg, spec)  # data that no spec can fit is refused first
+    drive, lag = align_acc(drive, cfg.acc_lag)
     resolution = resolve_spec(spec, drive)
     spec = resolution.spec
     drive = complete_drive(spec, drive)
@@ -161,8 +165,12 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
                         f"({', '.join(str(gears[g]) for g in weak)}): their kernels stay near zero (ridge) and are flagged")
     if drive.has("brk") and spec.brake.enabled and not np.any(drive.column("brk")[prep.splits.train] > 0):
         warnings.append("no braking in the training segment: the brake kernel is not identified (it stays 0)")
+    notes = list(resolution.notes)
+    if lag.applied:
+        notes.append(f"acc lags dv/dt by {lag.seconds:.2f} s (correlation {lag.corr_at_zero:.2f} at 0, {lag.corr_at_lag:.2f} "
+                     f"at the lag): shifted back ({lag.how})")
     return _Setup(spec, prep, template, ends, series, warnings, gears, {"load_preprocess": time.perf_counter() - t0},
-                  list(resolution.notes))
+                  notes, lag)
 
 
 def fit(drive: Drive, spec: ModelSpec, cfg: TrainConfig, *, log: Log | None = None,
@@ -184,7 +192,7 @@ def fit(drive: Drive, spec: ModelSpec, cfg: TrainConfig, *, log: Log | None = No
         cfg = scaled
     for note in s.notes:
         say(note)
-    say(f"preprocessed {drive.n} samples, {s.prep.splits.total_km:.1f} km; b* = {s.prep.bias.b_star:.5f} m/s^2; "
+    say(f"preprocessed {s.prep.drive.n} samples, {s.prep.splits.total_km:.1f} km; b* = {s.prep.bias.b_star:.5f} m/s^2; "
         f"windows fit/monitor/train/val = {len(s.ends.fit)}/{len(s.ends.monitor)}/{len(s.ends.train)}/{len(s.ends.val)}")
     jobs: list[ChildJob] = []
     try:
@@ -290,4 +298,5 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
         "after the selection")
     warnings = s.warnings + (list(unc.flags.values()) if unc is not None else [])
     return FitResult(spec, cfg, prep, ends, vm, values, selected, s1_select, s1_final, h_select, h_final,
-                     max(clamp_backbone, clamp_final), None, t, warnings, s.gears, s.notes, epoch0, rejected, unc)
+                     max(clamp_backbone, clamp_final), None, t, warnings, s.gears, s.notes, epoch0, rejected, unc,
+                     s.acc_lag)

@@ -1,0 +1,115 @@
+"""Time alignment of the measured acceleration with the speed it should be the derivative of.
+
+A logger that stamps the accelerometer and the speed on different buses, or filters one of them, delays
+`acc` against `vel`. The FIR channels see 1.25 s of history: a target delayed by more than that is out of
+their reach, and the window inconsistency of section 3.1 grows (docs/diagnostics.md). The delay is the
+lag that maximises the correlation of acc_{k+L} with dv/dt_k (a Savitzky-Golay derivative of the speed
+over 0.5 s), pooled over the moving samples of every segment; the correction shifts acc by it inside each
+segment and drops the samples left without a target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from phvehicle.datasets.schema import DataError, Drive
+
+MAX_LAG_S = 3.0  # lags searched: +-3 s
+MIN_LAG_SAMPLES = 2  # a shorter estimated lag is within the estimate's resolution and is not applied
+DERIVATIVE_S = 0.5  # length of the local quadratic that differentiates the speed
+MOVING_MPS = 0.5
+
+
+@dataclass(frozen=True)
+class AccLag:
+    """The estimated delay of acc behind dv/dt (> 0: acc lags) and whether it was removed."""
+
+    samples: int
+    seconds: float
+    corr_at_lag: float
+    corr_at_zero: float
+    applied: bool
+    how: str  # "auto" | "off" | "given"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def speed_derivative(v: np.ndarray, segment: np.ndarray, dt: float) -> np.ndarray:
+    """dv/dt per segment by a Savitzky-Golay derivative over DERIVATIVE_S (plain gradient on short pieces)."""
+    from scipy.signal import savgol_filter
+
+    out = np.zeros_like(v)
+    win = max(5, int(round(DERIVATIVE_S / dt)) | 1)
+    for s in np.unique(segment):
+        idx = np.flatnonzero(segment == s)
+        x = v[idx]
+        out[idx] = savgol_filter(x, win, 2, deriv=1, delta=dt) if x.size >= win else (np.gradient(x, dt) if x.size > 1 else 0.0)
+    return out
+
+
+def lag_correlations(acc: np.ndarray, dvdt: np.ndarray, segment: np.ndarray, moving: np.ndarray,
+                     max_lag: int) -> dict[int, float]:
+    """Pearson correlation of acc_{k+L} with dv/dt_k over pairs inside one segment with moving k, per lag L."""
+    out: dict[int, float] = {}
+    n = acc.size
+    for lag in range(-max_lag, max_lag + 1):
+        k = np.arange(max(0, -lag), min(n, n - lag))
+        k = k[(segment[k] == segment[k + lag]) & moving[k]]
+        if k.size < 10:
+            continue
+        c = np.corrcoef(acc[k + lag], dvdt[k])[0, 1]
+        if np.isfinite(c):
+            out[lag] = float(c)
+    return out
+
+
+def estimate_acc_lag(drive: Drive, max_lag_s: float = MAX_LAG_S) -> AccLag:
+    """The lag L (samples) maximising corr(acc_{k+L}, dv/dt_k); not yet applied."""
+    v, a, seg, dt = drive.column("vel"), drive.column("acc"), drive.frame["segment"].to_numpy(), drive.dt
+    corr = lag_correlations(a, speed_derivative(v, seg, dt), seg, v > MOVING_MPS, int(round(max_lag_s / dt)))
+    if not corr:
+        return AccLag(0, 0.0, float("nan"), float("nan"), False, "auto")
+    best = max(corr, key=lambda L: corr[L])
+    return AccLag(int(best), best * dt, corr[best], corr.get(0, float("nan")), False, "auto")
+
+
+def shift_acc(drive: Drive, lag: int) -> Drive:
+    """acc_k <- acc_{k+lag} inside each segment; the |lag| samples per segment left without a target are dropped."""
+    if lag == 0:
+        return drive
+    frame = drive.frame
+    seg = frame["segment"].to_numpy()
+    n = len(frame)
+    src = np.arange(n) + lag
+    ok = (src >= 0) & (src < n)
+    ok[ok] = seg[src[ok]] == seg[ok]
+    acc = frame["acc"].to_numpy()
+    out = frame.loc[ok].copy()
+    out["acc"] = acc[src[ok]]
+    out = out.reset_index(drop=True)
+    if len(out) == 0:
+        raise DataError(f"{drive.source}: shifting 'acc' by {lag} samples leaves no sample")
+    note = (f"column 'acc': shifted {lag * drive.dt:+.2f} s ({lag:+d} samples) to align it with dv/dt; "
+            f"{n - len(out)} samples at segment ends dropped")
+    split = int(ok[:drive.official_split].sum()) if drive.official_split is not None else None
+    return replace(drive, frame=out, notes=[*drive.notes, note], official_split=split)
+
+
+def align_acc(drive: Drive, how: str = "auto") -> tuple[Drive, AccLag]:
+    """Estimate the lag of acc behind dv/dt and, per `how`, remove it: "auto" when at least
+    MIN_LAG_SAMPLES, "off" never, or a number of seconds given by the user."""
+    est = estimate_acc_lag(drive)
+    if how == "off":
+        return drive, replace(est, how="off")
+    if how == "auto":
+        lag = est.samples if abs(est.samples) >= MIN_LAG_SAMPLES and est.corr_at_lag > est.corr_at_zero else 0
+        return shift_acc(drive, lag), replace(est, applied=lag != 0, how="auto")
+    try:
+        seconds = float(how)
+    except ValueError:
+        raise DataError(f"--acc-lag must be 'auto', 'off' or seconds, got {how!r}") from None
+    lag = int(round(seconds / drive.dt))
+    return shift_acc(drive, lag), replace(est, samples=lag, seconds=lag * drive.dt, applied=lag != 0, how="given")
