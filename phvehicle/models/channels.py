@@ -59,6 +59,7 @@ class GraphInputs:
     alt: Any | None  # alt1..alt21 window, local_window mode
     scale: dict[str, Any]  # name -> nnodely Constant
     init: dict[str, Any]  # parameter name -> initial values (nested lists), overrides the defaults
+    memo: dict[str, Any] = field(default_factory=dict)  # streams shared by several builders (declared once)
     seed: int = 7  # the residual's initial draw
     others: dict[str, Any] = field(default_factory=dict)  # further inputs, declared on first use
 
@@ -118,12 +119,35 @@ def road_channel(ctx: GraphInputs) -> Channel:
     return Channel("road", stream, params, ("vel",), "aggregate road load")
 
 
+def brake_input(ctx: GraphInputs) -> Any:
+    """The brake window the brake FIR reads, b~_{k-n_h+1..k}, motion-gated by default (eq. 31 amended):
+    each tap is b~_j gamma(v_j), gamma(v) = clip(v / v_g, 0, 1). A friction brake held at standstill holds
+    the car and decelerates nothing; with the gate, pressure applied while stopped never becomes a
+    force after the car pulls away, and F_brake = 0 whenever the car stood still over the whole window."""
+    if "brake_input" not in ctx.memo:
+        n_h, b = ctx.spec.n_h, ctx.spec.brake
+        x = ctx.brake.sw(n_h) / ctx.scale["brk_scale"]
+        if b.motion_gate:
+            u = ctx.vel.sw(n_h) / nn.Constant("brake_gate_mps", values=[b.gate_speed_mps])
+            x = x * (nn.Relu(u) - nn.Relu(u - 1.0))
+        ctx.memo["brake_input"] = x
+    return ctx.memo["brake_input"]
+
+
+def motion_gate(v: np.ndarray, gate_speed_mps: float) -> np.ndarray:
+    """gamma(v) = clip(v / v_g, 0, 1), the numpy twin of the graph's gate (regressors, fused evaluator)."""
+    return np.clip(np.asarray(v, dtype=np.float64) / gate_speed_mps, 0.0, 1.0)
+
+
 def brake_channel(ctx: GraphInputs) -> Channel:
-    """a_brake = w_b^T b~_k^[n_h] with w_b >= 0, eq. (31) divided by M."""
+    """a_brake = w_b^T (gamma(v) b~)_k^[n_h] with w_b >= 0, eq. (31) divided by M (gate: `brake_input`)."""
     n_h = ctx.spec.n_h
     w = nn.Parameter("wb", sw=n_h, values=_init(ctx.init, "wb", np.zeros((n_h, 1))))
-    stream = nn.Fir(W=w)(ctx.brake.sw(n_h) / ctx.scale["brk_scale"])
-    return Channel("brake", stream, {"wb": ParamInfo((n_h, 1), NONNEG, "brake")}, (ctx.spec.brake.input,), "FIR of the brake command")
+    stream = nn.Fir(W=w)(brake_input(ctx))
+    gated = ctx.spec.brake.motion_gate
+    inputs = (ctx.spec.brake.input, "vel") if gated else (ctx.spec.brake.input,)
+    return Channel("brake", stream, {"wb": ParamInfo((n_h, 1), NONNEG, "brake")}, inputs,
+                   "FIR of the brake command" + (" (motion-gated)" if gated else ""))
 
 
 def grade_channel(ctx: GraphInputs) -> Channel:
@@ -161,7 +185,7 @@ def residual_features(ctx: GraphInputs) -> dict[str, Feature]:
             inc = ctx.drive.sw([-n_h, 0]) - ctx.drive.sw([-n_h - 1, -1])
             out[f] = Feature(inc / ctx.scale["trq_scale"], n_h, True, trq)
         elif f == "brake_history" and ctx.brake is not None:
-            out[f] = Feature(ctx.brake.sw(n_h) / ctx.scale["brk_scale"], n_h, True, brk)
+            out[f] = Feature(brake_input(ctx), n_h, True, brk)
         elif f == "altitude" and ctx.grade is not None:
             out[f] = Feature(ctx.grade.sw(vh) / ctx.scale["grade_scale"], vh, True, "grade")
         elif f == "altitude" and ctx.alt is not None:

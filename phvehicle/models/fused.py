@@ -52,6 +52,9 @@ class FusedPlan:
         self.offsets: dict[str, int] = {}
         self.n_u = 0
         self.gear_input: str | None = None
+        # the brake's motion gate (eq. 31 amended), applied to the raw brake window when u is packed, so
+        # everything after stays linear in u: {"brake", "speed", "taps", "speed_mps"} or None
+        self.brake_gate: dict[str, Any] | None = None
         self.centers = np.zeros(0)
         self.h0 = 0
         self.A = np.zeros((0, 0))
@@ -84,6 +87,9 @@ def fused_plan(vm: VehicleModel) -> FusedPlan:
     dims = {n: d for n, d in dims_all.items() if n != TARGET}
     plan = FusedPlan()
     plan.gear_input = "gear" if "gear" in sizes else None
+    if spec.brake.motion_gate and spec.brake.input in sizes:
+        plan.brake_gate = {"brake": spec.brake.input, "speed": "vel", "taps": spec.n_h,
+                           "speed_mps": float(spec.brake.gate_speed_mps)}
     for name in onnx_input_order(vm):
         if name == plan.gear_input:
             continue
@@ -325,7 +331,8 @@ class FusedVehicle(torch.nn.Module):
         """How `forward` / `a_hat` read their inputs and name their outputs (stored with `export_fused`)."""
         p = self.plan
         return {"inputs": [{"name": n, "samples": k, "dim": d, "offset": p.offsets[n]} for n, k, d in p.inputs],
-                "n_u": p.n_u, "gear_input": p.gear_input, "outputs": list(p.columns), "present": list(p.outputs),
+                "n_u": p.n_u, "gear_input": p.gear_input, "brake_gate": p.brake_gate,
+                "outputs": list(p.columns), "present": list(p.outputs),
                 "dtype": str(self.dtype_).replace("torch.", "")}
 
     def run(self, u: torch.Tensor, gear: torch.Tensor) -> torch.Tensor:
@@ -363,6 +370,8 @@ class FusedVehicle(torch.nn.Module):
     def step(self, windows: Mapping[str, np.ndarray]) -> float:
         """a_hat of one sample in float64 numpy (each window [1, samples, dim] or [samples, dim])."""
         p, q = self.plan, self._np
+        if p.brake_gate is not None:
+            windows = gate_brake_window(p.brake_gate, {k: np.asarray(v).reshape(1, *np.shape(v)[-2:]) for k, v in windows.items()})
         u = np.concatenate([np.ravel(windows[name]) for name, _, _ in p.inputs]).astype(np.float64, copy=False)
         idx = int(np.searchsorted(q["mids"], np.ravel(windows[p.gear_input])[-1], side="right")) \
             if p.gear_input is not None else 0
@@ -381,9 +390,27 @@ class FusedVehicle(torch.nn.Module):
         return a
 
 
+def gate_brake_window(gate: Mapping[str, Any], windows: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The windows with the brake window's taps multiplied by clip(v_j / v_g, 0, 1), v_j the speed at each
+    tap (the graph's `channels.brake_input`). Needs only numpy."""
+    out = dict(windows)
+    name, taps = gate["brake"], int(gate["taps"])
+    if name not in out or gate["speed"] not in out:
+        raise ExportError(f"fused evaluator: missing input '{name if name not in out else gate['speed']}'")
+    b, v = np.asarray(out[name], dtype=np.float64), np.asarray(out[gate["speed"]], dtype=np.float64)
+    if v.ndim != 3 or v.shape[1] < taps or b.ndim != 3 or b.shape[1] != taps:
+        raise ExportError(f"fused evaluator: the gated brake needs '{name}' [batch, {taps}, 1] and "
+                          f"'{gate['speed']}' with at least {taps} samples")
+    out[name] = b * np.clip(v[:, -taps:, :] / float(gate["speed_mps"]), 0.0, 1.0)
+    return out
+
+
 def pack_windows(layout: Mapping[str, Any], windows: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The fused evaluator's inputs: u [N, n_u] (every window but the gear's, flattened as
-    window[sample, dim], in `layout` order) and the newest gear sample [N]. Needs only numpy."""
+    window[sample, dim], in `layout` order; the brake window motion-gated when the layout says so) and
+    the newest gear sample [N]. Needs only numpy."""
+    if layout.get("brake_gate"):
+        windows = gate_brake_window(layout["brake_gate"], windows)
     parts = []
     for entry in layout["inputs"]:
         name, samples, dim = entry["name"], int(entry["samples"]), int(entry["dim"])

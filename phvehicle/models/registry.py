@@ -208,7 +208,7 @@ def _road_windows(spec: ModelSpec) -> dict[str, int]:
 
 
 def _road_regressors(spec, w, scales):
-    v = w["vel"][:, 0, 0] / scales["v_scale"]
+    v = w["vel"][:, -1, 0] / scales["v_scale"]  # the newest sample (the gated brake widens the window)
     return [(t, (v ** ROAD_POWER[t])[:, None]) for t in spec.road.terms], None
 
 
@@ -225,11 +225,16 @@ def _road_fold(fc: FoldContext) -> Fold:
 
 
 def _brake_windows(spec: ModelSpec) -> dict[str, int]:
+    if spec.brake.motion_gate:  # one speed per tap for the gate (`channels.brake_input`)
+        return {spec.brake.input: spec.n_h, "vel": spec.n_h}
     return {spec.brake.input: spec.n_h}
 
 
 def _brake_regressors(spec, w, scales):
-    return [("wb", w[spec.brake.input][:, :, 0] / scales["brk_scale"])], None
+    b = w[spec.brake.input][:, :, 0] / scales["brk_scale"]
+    if spec.brake.motion_gate:
+        b = b * ch.motion_gate(w["vel"][:, -spec.n_h:, 0], spec.brake.gate_speed_mps)
+    return [("wb", b)], None
 
 
 def _brake_quantities(spec, col, scales):

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from phvehicle.datasets.schema import DataError, Drive
-from phvehicle.models.spec import RESIDUAL_FEATURES, ModelSpec
+from phvehicle.models.spec import RESIDUAL_FEATURES, ModelSpec, auto_bound
 
 SINGLE_SPEED = (1,)
 
@@ -83,7 +83,8 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
         dropped = [f for f in RESIDUAL_FEATURES if f not in features]
         if dropped and spec.residual.enabled:
             notes.append(f"residual features follow the data: {', '.join(features)} (no {', '.join(dropped)})")
-    out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=frozenset())
+    left = frozenset({"residual.bound_mps2"}) & auto  # needs the stage-1 error: `resolve_bound`
+    out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=left)
     return Resolution(out, notes, warnings)
 
 
@@ -94,3 +95,14 @@ def complete_drive(spec: ModelSpec, drive: Drive) -> Drive:
     frame = drive.frame.copy()
     frame["gear"] = 1.0
     return replace(drive, frame=frame, absent=drive.absent - {"gear"})
+
+
+def resolve_bound(spec: ModelSpec, rmse_backbone: float) -> tuple[ModelSpec, str | None]:
+    """Fill `[residual] bound_mps2 = "auto"` from the stage-1 backbone's RMSE on the fit windows (`spec.auto_bound`)."""
+    if "residual.bound_mps2" not in spec.auto:
+        return spec, None
+    b = auto_bound(rmse_backbone)
+    res = replace(spec.residual, bound_mps2=b)
+    note = (f"residual bound B = {b:.3f} m/s^2 (\"auto\": the paper's 0.45 scaled by this backbone's fit RMSE "
+            f"{rmse_backbone:.4f} / the paper's 0.1087, never below 0.45)")
+    return spec.replace(residual=res, auto=spec.auto - {"residual.bound_mps2"}), note

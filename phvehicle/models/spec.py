@@ -39,12 +39,21 @@ MAX_N_H = 100  # 5 s of history at 20 Hz (the paper uses 25); the regressors gro
 MAX_SMOOTHING_M = 10_000.0
 MAX_RESIDUAL_BOUND = 10.0  # m/s^2, about 1 g (the paper's B is 0.45)
 MAX_HIDDEN, MAX_LAYERS = 1024, 8
+MAX_GATE_SPEED = 5.0  # m/s: the brake's motion gate is a standstill detector, not a speed schedule
 
 AUTO = "auto"
 # Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
 # Until then they hold the placeholder below, the paper's full model (what `model show` displays).
 AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "road.enabled", "brake.enabled", "grade.enabled",
-                       "grade.mode", "residual.features"})
+                       "grade.mode", "residual.features", "residual.bound_mps2"})
+# [residual] bound_mps2 = "auto": the paper's B = 0.45 m/s^2 is 4.1 times its structured baseline's error
+# (Table 1, 0.1087 m/s^2); "auto" keeps that ratio to this drive's stage-1 error, never below 0.45
+PAPER_BOUND_MPS2, PAPER_FIR_RMSE = 0.45, 0.1087
+
+
+def auto_bound(rmse_backbone: float) -> float:
+    """B for `bound_mps2 = "auto"`: max(0.45, 0.45 x RMSE_FIR / 0.1087), capped at MAX_RESIDUAL_BOUND."""
+    return float(min(max(PAPER_BOUND_MPS2, PAPER_BOUND_MPS2 * rmse_backbone / PAPER_FIR_RMSE), MAX_RESIDUAL_BOUND))
 
 class SpecError(ValueError):
     """An invalid model description; the message names the file and the key."""
@@ -74,6 +83,8 @@ class RoadSpec:
 class BrakeSpec:
     enabled: bool = True
     input: str = "brk"
+    motion_gate: bool = True  # eq. (31) amended: brake taps count only while the car moves (false: the paper's)
+    gate_speed_mps: float = 0.5  # v_g of the gate clip(v / v_g, 0, 1)
 
 
 @dataclass(frozen=True)
@@ -266,6 +277,8 @@ def _validate(spec: ModelSpec) -> None:
         bad = [t for t in spec.road.terms if t not in ROAD_TERMS]
         if bad or not spec.road.terms or len(set(spec.road.terms)) != len(spec.road.terms):
             raise SpecError(f"{src}: [road] terms must be distinct names from {list(ROAD_TERMS)}, got {list(spec.road.terms)}")
+    if not (math.isfinite(spec.brake.gate_speed_mps) and 0 < spec.brake.gate_speed_mps <= MAX_GATE_SPEED):
+        raise SpecError(f"{src}: [brake] gate_speed_mps must be in (0, {MAX_GATE_SPEED:g}] m/s, got {spec.brake.gate_speed_mps}")
     if spec.grade.mode not in GRADE_MODES:
         raise SpecError(f"{src}: [grade] mode must be one of {list(GRADE_MODES)}, got {spec.grade.mode!r}")
     if not spec.grade.smoothing_m > 0:

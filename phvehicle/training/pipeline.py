@@ -23,7 +23,7 @@ from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.features import FeatureMap
 from phvehicle.models.postprocess import clamp_parameters
 from phvehicle.models.registry import kind
-from phvehicle.models.resolve import complete_drive, resolve_spec
+from phvehicle.models.resolve import complete_drive, resolve_bound, resolve_spec
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
 from phvehicle.training import checks, identifiability, robust, stage1, stage2
@@ -98,7 +98,7 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
         return res.values, res
     if cfg.stage1 in robust.WEIGHTS:
         res = robust.solve_irls_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, cfg.stage1,
-                                       gear, spec.drive.gears)
+                                       gear, spec.drive.gears, margin=int(round(robust.EVENT_MARGIN_S / prep.drive.dt)))
         return res.values, res
     vm = build_vehicle(spec, prep.scales, seed=cfg.seed)
     names = load_runs(vm.modely, series, ends, max(vm.windows.values()), "s1_")
@@ -223,6 +223,15 @@ def _threads() -> int:
     return torch.get_num_threads()
 
 
+def _backbone_rmse(spec: ModelSpec, prep: Prepared, values: dict[str, np.ndarray], ends: np.ndarray, seed: int) -> float:
+    """RMSE of the backbone a_FIR against a_bar at `ends` (the gradient path has no stage-1 residual)."""
+    from phvehicle.models.evaluate import graph_windows, run_graph
+
+    vm = build_vehicle(spec, prep.scales, values, seed=seed)
+    a_fir = run_graph(vm, graph_windows(vm, prep.series(), ends))["a_fir"]
+    return float(np.sqrt(np.mean((a_fir - prep.acc_bar[ends]) ** 2)))
+
+
 def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: Progress | None,
               jobs: list[ChildJob] | None) -> FitResult:
     """Steps 2-3: stage 1 on 0-30 km and, refitted, on 0-36 km; epoch selection on 0-30/30-36 km; the
@@ -233,6 +242,11 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     values_fit, _ = clamp_parameters(values_fit, s.template.params)
     t["stage1"] = time.perf_counter() - t0
     say(f"stage 1 ({cfg.stage1}) on 0-{prep.splits.fit_end_km:.1f} km done in {t['stage1']:.2f} s")
+    rmse_fit = s1_select.rmse_fit if s1_select is not None else _backbone_rmse(spec, prep, values_fit, ends.fit, cfg.seed)
+    spec, note = resolve_bound(spec, rmse_fit)
+    if note:
+        s.notes.append(note)
+        say(note)
 
     t0 = time.perf_counter()
     values_train, s1_final = _stage1(spec, prep, ends.train, cfg, s.template, progress)

@@ -47,7 +47,8 @@ def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[
     kinds = [k for k in present(spec) if k.backbone]
     sizes: dict[str, int] = {}
     for k in kinds:
-        sizes.update(k.regressor_windows(spec))
+        for name, n in k.regressor_windows(spec).items():
+            sizes[name] = max(sizes.get(name, 0), n)  # every kind reads the newest samples of one window
     w = make_windows(series, sizes, ends)
     cols: list[np.ndarray] = []
     blocks: dict[str, slice] = {}

@@ -9,7 +9,9 @@ solution and sigma = 1.4826 MAD(r) (a robust noise scale). Every iteration is th
 - Tukey bisquare, c = 4.685: w = (1 - (u / c)^2)^2 for |u| < c, else 0. Redescending: a deceleration the
   observed channels cannot explain at all (an unlogged friction brake, a kerb) gets weight 0 and stops
   biasing the road load. It starts from the converged Huber solution (IRLS for a redescending weight
-  needs a good start).
+  needs a good start). An unexplained braking event ramps in and out, so with Tukey weights the zero
+  weight is finally extended EVENT_MARGIN_S = 0.5 s to either side of every run of downweighted windows
+  (a brake's pressure rise or release takes 0.2-0.5 s) and the solve repeated once.
 """
 
 from __future__ import annotations
@@ -29,6 +31,10 @@ MAX_ITER = 50
 TOL = 1e-6  # largest weight change that ends the iterations
 CACHE_BYTES = 256 * 2 ** 20  # regressor blocks are kept in memory below this size, rebuilt above it
 DOWNWEIGHTED = 0.5  # a window with w below this counts as downweighted in the report
+# An unexplained braking event ramps in and out (brake pressure rise and release take 0.2-0.5 s): the
+# windows next to a rejected one belong to the same event but have residuals the bisquare does not reject.
+# Tukey's zero weight is therefore extended EVENT_MARGIN_S to either side of each run of downweighted windows.
+EVENT_MARGIN_S = 0.5
 
 
 def weight(kind: str, u: np.ndarray) -> np.ndarray:
@@ -46,11 +52,27 @@ def robust_scale(r: np.ndarray) -> float:
     return max(MAD_TO_SIGMA * mad, 1e-9)
 
 
+def event_mask(ends: np.ndarray, flagged: np.ndarray, margin: int) -> np.ndarray:
+    """`flagged` widened by `margin` window ends to either side, within contiguous runs of `ends`."""
+    out = flagged.copy()
+    if margin <= 0 or not flagged.any():
+        return out
+    idx = np.flatnonzero(flagged)
+    for k in range(-margin, margin + 1):
+        j = idx + k
+        ok = (j >= 0) & (j < ends.size)
+        same = np.abs(ends[j[ok]] - ends[idx[ok]]) == abs(k)  # no gap between the two window ends
+        out[j[ok][same]] = True
+    return out
+
+
 def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
                       infos: dict[str, ParamInfo], lam: float, kind: str, gear_at_ends: np.ndarray | None = None,
-                      gears: tuple[int, ...] = (), block: int = BLOCK) -> Stage1Result:
+                      gears: tuple[int, ...] = (), block: int = BLOCK, margin: int = 0) -> Stage1Result:
     """Eq. (41)-(42) with robust weights (`kind` in WEIGHTS); `Stage1Result.weights` holds the final w_k
-    per window (in `ends` order), `robust` the scale, the iterations and how many windows were downweighted."""
+    per window (in `ends` order), `robust` the scale, the iterations and how many windows were downweighted.
+    With Tukey weights and `margin` > 0 (window ends; the pipeline passes EVENT_MARGIN_S), the windows within
+    `margin` of a downweighted run get weight 0 too, and the solve is repeated once."""
     if kind not in WEIGHTS:
         raise ValueError(f"robust stage 1: weight must be one of {WEIGHTS}, got {kind!r}")
     n = len(ends)
@@ -95,11 +117,19 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
             history.append({"weight": stage, "sigma": sigma, "max_weight_change": change})
             if change < TOL:
                 break
+    widened = 0
+    if kind == "tukey" and margin > 0:
+        low = w < DOWNWEIGHTED
+        events = event_mask(ends, low, margin)
+        widened = int(np.sum(events & ~low))
+        w = np.where(events, 0.0, w)
+        res, r = solve(w)
     res.weights = w
     res.rmse_fit = float(np.sqrt(np.mean(r ** 2))) if n else 0.0
     res.robust = {
         "weight": kind, "tuning_constant": TUNING[kind], "scale_mps2": robust_scale(r),
-        "iterations": len(history), "windows": n,
+        "iterations": len(history), "windows": n, "event_margin_windows": margin if kind == "tukey" else 0,
+        "widened": widened,
         "downweighted": int(np.sum(w < DOWNWEIGHTED)), "rejected": int(np.sum(w == 0.0)),
         "effective_windows": float(w.sum()), "rmse_fit_weighted": float(np.sqrt(np.sum(w * r ** 2) / max(w.sum(), 1e-300))),
         "mean_residual_downweighted_mps2": float(np.mean(r[w < DOWNWEIGHTED])) if np.any(w < DOWNWEIGHTED) else None,
