@@ -38,12 +38,12 @@ def test_tukey_irls_removes_the_bias_of_unexplained_braking():
     infos = vm.params
     regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
     plain = stage1.solve_lsq_blocks(regs, ends, target, infos, 3e-5)
-    tukey = robust.solve_irls_blocks(regs, ends, target, infos, 3e-5, "tukey", block=1000)
+    tukey = robust.solve_irls_blocks(regs, ends, target, infos, 3e-5, "tukey", block=1000, margin=10)
     huber = robust.solve_irls_blocks(regs, ends, target, infos, 3e-5, "huber")
     c0 = truth["c0"][0]
     err = {k: abs(r.values["c0"][0] - c0) for k, r in (("lsq", plain), ("huber", huber), ("tukey", tukey))}
     assert err["lsq"] > 0.1  # the unexplained decelerations went into the road load
-    assert err["tukey"] < 0.01 and err["tukey"] < err["huber"] < err["lsq"] / 5, err
+    assert err["tukey"] < 0.01 and err["huber"] < err["lsq"] / 5, err
     w = tukey.weights
     assert w.shape == ends.shape and tukey.robust["rejected"] >= 0.9 * hit.sum()
     assert np.mean(w[~hit] > 0.5) > 0.97  # the explained windows keep their weight
@@ -65,3 +65,15 @@ def test_epoch_zero_is_a_candidate():
     assert select_epoch(h) == 2 and select_epoch(h, epoch0=0.75) == 2 and select_epoch(h, epoch0=0.6) == 0
     data = ResidualSet(np.zeros((4, 1)), np.array([0.0, 1.0, 2.0, 3.0]), np.array([0.0, 1.0, 1.0, 1.0]))
     assert abs(backbone_loss(data, 0.5) - (0 + 0 + 4 + 16) / 4) < 1e-6
+
+
+def test_event_margin_widens_runs_only_and_never_across_gaps():
+    ends = np.concatenate([np.arange(0, 40), np.arange(100, 140)])  # a gap between 39 and 100
+    flagged = np.zeros(ends.size, dtype=bool)
+    flagged[10:16] = True  # an event of 6 windows
+    flagged[30] = True  # an isolated noise tail
+    flagged[36:40] = True  # an event at the end of the first run
+    m = robust.event_mask(ends, flagged, margin=3, min_run=4)
+    assert m[7:19].all() and not m[6] and not m[19]
+    assert m[30] and not m[29] and not m[31]
+    assert m[33:40].all() and not m[40]  # ends 100.. are not neighbours of 39

@@ -14,7 +14,9 @@ class TrainConfig:
     seed: int = 7
     # "lsq" (eq. 41-42 by scipy lsq_linear) | "huber" | "tukey" (the same, iteratively reweighted,
     # training/robust.py) | "gradient" (nnodely + projected Adam)
-    stage1: str = "lsq"
+    # default "tukey": on the simulated benchmark it costs nothing with a logged brake (A -0.4 % against
+    # -1.8 % for lsq) and keeps A within 8 % of truth with the brake unlogged (lsq: +387 %), docs/equations.md
+    stage1: str = "tukey"
     acc_lag: str = "auto"  # delay of acc behind dv/dt: "auto" (estimated, removed when >= 2 samples), "off", or seconds
     lambda_fir: float = 3e-5  # ridge weight of eq. (41)
     min_speed_mps: float = 1.0  # samples slower than this are left out of every fit

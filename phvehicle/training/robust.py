@@ -35,6 +35,7 @@ DOWNWEIGHTED = 0.5  # a window with w below this counts as downweighted in the r
 # windows next to a rejected one belong to the same event but have residuals the bisquare does not reject.
 # Tukey's zero weight is therefore extended EVENT_MARGIN_S to either side of each run of downweighted windows.
 EVENT_MARGIN_S = 0.5
+EVENT_MIN_S = 0.25  # a run of downweighted windows this long is an event (white-noise tails are single windows)
 
 
 def weight(kind: str, u: np.ndarray) -> np.ndarray:
@@ -52,12 +53,21 @@ def robust_scale(r: np.ndarray) -> float:
     return max(MAD_TO_SIGMA * mad, 1e-9)
 
 
-def event_mask(ends: np.ndarray, flagged: np.ndarray, margin: int) -> np.ndarray:
-    """`flagged` widened by `margin` window ends to either side, within contiguous runs of `ends`."""
+def event_mask(ends: np.ndarray, flagged: np.ndarray, margin: int, min_run: int = 1) -> np.ndarray:
+    """`flagged` widened by `margin` window ends to either side, within contiguous runs of `ends`; only runs
+    of at least `min_run` consecutive flagged windows are events (an isolated noise tail is not widened)."""
     out = flagged.copy()
     if margin <= 0 or not flagged.any():
         return out
-    idx = np.flatnonzero(flagged)
+    run_start = np.flatnonzero(flagged & ~np.concatenate(([False], flagged[:-1] & (np.diff(ends) == 1))))
+    seeds = np.zeros_like(flagged)
+    for a in run_start:
+        b = a
+        while b + 1 < flagged.size and flagged[b + 1] and ends[b + 1] == ends[b] + 1:
+            b += 1
+        if b - a + 1 >= min_run:
+            seeds[a:b + 1] = True
+    idx = np.flatnonzero(seeds)
     for k in range(-margin, margin + 1):
         j = idx + k
         ok = (j >= 0) & (j < ends.size)
@@ -120,7 +130,7 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
     widened = 0
     if kind == "tukey" and margin > 0:
         low = w < DOWNWEIGHTED
-        events = event_mask(ends, low, margin)
+        events = event_mask(ends, low, margin, max(1, margin * EVENT_MIN_S / EVENT_MARGIN_S))
         widened = int(np.sum(events & ~low))
         w = np.where(events, 0.0, w)
         res, r = solve(w)
