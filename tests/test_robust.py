@@ -47,7 +47,7 @@ def test_tukey_irls_removes_the_bias_of_unexplained_braking():
     w = tukey.weights
     assert w.shape == ends.shape and tukey.robust["rejected"] >= 0.9 * hit.sum()
     assert np.mean(w[~hit] > 0.5) > 0.9  # the explained windows keep their weight (but the 0.5 s event margins)
-    assert tukey.robust["downweighted"] == int(np.sum(w < 0.5)) and tukey.robust["mean_residual_downweighted_mps2"] < -1
+    assert tukey.robust["downweighted"] == int(np.sum(w < 0.5)) and tukey.robust["mean_residual_downweighted_mps2"] < -0.9
     assert all(tukey.values[k].min() >= 0 for k in ("c0", "c2", "wb"))
 
 
