@@ -95,7 +95,10 @@ def shift_acc(drive: Drive, lag: int) -> Drive:
     note = (f"column 'acc': shifted {lag * drive.dt:+.2f} s ({lag:+d} samples) to align it with dv/dt; "
             f"{n - len(out)} samples at segment ends dropped")
     split = int(ok[:drive.official_split].sum()) if drive.official_split is not None else None
-    return replace(drive, frame=out, notes=[*drive.notes, note], official_split=split)
+    changes = {"frame": out, "notes": [*drive.notes, note], "official_split": split}
+    if getattr(drive, "trips", None):  # per-file row ranges follow the dropped rows
+        changes["trips"] = [replace(t, start=int(ok[:t.start].sum()), stop=int(ok[:t.stop].sum())) for t in drive.trips]
+    return replace(drive, **changes)
 
 
 def align_acc(drive: Drive, how: str = "auto") -> tuple[Drive, AccLag]:

@@ -161,12 +161,15 @@ def unfitted_gears(prep: Prepared, ends: np.ndarray, fitted: Mapping[int, int], 
 
 
 def part_labels(prep: Prepared) -> np.ndarray:
-    """A label per sample naming the piece of the record it belongs to: its file when the loader
-    recorded one (column `file`), otherwise its segment."""
-    frame = prep.drive.frame
-    if "file" in frame.columns:
-        return frame["file"].astype(str).to_numpy()
-    return np.asarray([f"segment {int(s)}" for s in frame["segment"].to_numpy()], dtype=object)
+    """A label per sample naming the piece of the record it belongs to: its file (trip) when the loader
+    recorded them, otherwise its segment."""
+    drive = prep.drive
+    if getattr(drive, "trips", None):
+        out = np.empty(drive.n, dtype=object)
+        for trip in drive.trips:
+            out[trip.start:trip.stop] = trip.name
+        return out
+    return np.asarray([f"segment {int(s)}" for s in drive.frame["segment"].to_numpy()], dtype=object)
 
 
 def downweighted_per_segment(prep: Prepared, ends: np.ndarray, weights: np.ndarray | None,
