@@ -18,6 +18,9 @@ from phvehicle.datasets.schema import DataError, Drive
 
 MAX_LAG_S = 3.0  # lags searched: +-3 s
 MIN_LAG_SAMPLES = 2  # a shorter estimated lag is within the estimate's resolution and is not applied
+# and a lag must explain at least this share of the mismatch left at lag 0, (1 - r_0^2) - (1 - r_L^2),
+# relative to 1 - r_0^2: a flat correlation peak (a few samples either way within noise) is no delay
+MIN_GAIN = 0.10
 DERIVATIVE_S = 0.5  # length of the local quadratic that differentiates the speed
 MOVING_MPS = 0.5
 
@@ -103,12 +106,14 @@ def shift_acc(drive: Drive, lag: int) -> Drive:
 
 def align_acc(drive: Drive, how: str = "auto") -> tuple[Drive, AccLag]:
     """Estimate the lag of acc behind dv/dt and, per `how`, remove it: "auto" when at least
-    MIN_LAG_SAMPLES, "off" never, or a number of seconds given by the user."""
+    MIN_LAG_SAMPLES and it removes at least MIN_GAIN of the mismatch 1 - r^2, "off" never, or a number of
+    seconds given by the user."""
     est = estimate_acc_lag(drive)
     if how == "off":
         return drive, replace(est, how="off")
     if how == "auto":
-        lag = est.samples if abs(est.samples) >= MIN_LAG_SAMPLES and est.corr_at_lag > est.corr_at_zero else 0
+        gain = ((1 - est.corr_at_zero ** 2) - (1 - est.corr_at_lag ** 2)) / max(1 - est.corr_at_zero ** 2, 1e-12)
+        lag = est.samples if abs(est.samples) >= MIN_LAG_SAMPLES and gain >= MIN_GAIN else 0
         return shift_acc(drive, lag), replace(est, applied=lag != 0, how="auto")
     try:
         seconds = float(how)
