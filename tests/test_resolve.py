@@ -20,7 +20,7 @@ def test_auto_resolves_an_ev_log_without_gear_brake_or_altitude(short_drive_dir)
     drive = load_drive(short_drive_dir / "drive.csv", parse_column_map(NO_GEAR_BRAKE_ALT))
     r = resolve_spec(load_spec(), drive)
     s = r.spec
-    assert s.auto == {"residual.bound_mps2"} and s.drive.enabled and s.drive.gears == (1,)  # B needs stage 1
+    assert s.resolved and s.drive.enabled and s.drive.gears == (1,)
     assert not s.brake.enabled and not s.grade.enabled and s.road.enabled
     assert s.residual.features == ("drive_history", "drive_increments", "velocity_history", "velocity")
     assert any("single-speed" in n for n in r.notes)
@@ -51,9 +51,11 @@ def test_explicit_keys_are_kept_and_checked(short_drive_dir):
 
 def test_resolved_spec_round_trips_through_toml(short_drive_dir, tmp_path):
     drive = load_drive(short_drive_dir / "drive.csv", parse_column_map("brk=none"))
-    s, note = resolve_bound(resolve_spec(load_spec().with_mass(1440.0), drive).spec, 0.2)
+    auto_b = spec_from_dict({"residual": {"bound_mps2": "auto"}}).with_mass(1440.0)
+    assert "residual.bound_mps2" in auto_b.auto and "residual.bound_mps2" not in load_spec().auto
+    s, note = resolve_bound(resolve_spec(auto_b, drive).spec, 0.2)
     assert s.resolved and abs(s.residual.bound_mps2 - 0.45 * 0.2 / 0.1087) < 1e-12 and "auto" in note
-    assert resolve_bound(resolve_spec(load_spec(), drive).spec, 0.05)[0].residual.bound_mps2 == 0.45
+    assert resolve_bound(resolve_spec(auto_b, drive).spec, 0.05)[0].residual.bound_mps2 == 0.45
     path = tmp_path / "spec.toml"
     path.write_text(spec_to_toml(s, "resolved"), encoding="utf-8")
     back = load_spec(path)
@@ -74,7 +76,7 @@ def test_fit_without_spec_on_a_log_without_gear_and_brake(short_drive_dir, tmp_p
     assert list(m["parameters"]["drive_kernels"]) == ["1"] and m["parameters"]["brake_kernel"] is None
     assert any("single-speed" in n for n in m["notes"]) and any("no brake column" in w for w in m["warnings"])
     spec = load_spec(out / "model" / "spec.toml")
-    assert spec.resolved and spec.drive.gears == (1,) and not spec.brake.enabled and spec.residual.bound_mps2 >= 0.45
+    assert spec.resolved and spec.drive.gears == (1,) and not spec.brake.enabled and spec.residual.bound_mps2 == 0.45
     x = m["extrapolation"]
     assert set(x["input_ranges"]) == {"vel", "trq", "grade"} and 0.0 <= x["share_outside"] <= 1.0
     v_lo, v_hi = x["input_ranges"]["vel"]

@@ -45,7 +45,9 @@ AUTO = "auto"
 # Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
 # Until then they hold the placeholder below, the paper's full model (what `model show` displays).
 AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "road.enabled", "brake.enabled", "grade.enabled",
-                       "grade.mode", "residual.features", "residual.bound_mps2"})
+                       "grade.mode", "residual.features"})
+# keys that accept "auto" when written, but whose default is a value (the paper's)
+OPT_IN_AUTO = frozenset({"residual.bound_mps2"})
 # [residual] bound_mps2 = "auto": the paper's B = 0.45 m/s^2 is 4.1 times its structured baseline's error
 # (Table 1, 0.1087 m/s^2); "auto" keeps that ratio to this drive's stage-1 error, never below 0.45
 PAPER_BOUND_MPS2, PAPER_FIR_RMSE = 0.45, 0.1087
@@ -204,8 +206,9 @@ def spec_from_dict(raw: dict[str, Any], source: str = "<dict>") -> ModelSpec:
             raise SpecError(f"{source}: unknown table [{section}]; known: {', '.join(known)}")
         if not isinstance(table, dict):
             raise SpecError(f"{source}: [{section}] must be a table")
-        given = {k: v for k, v in table.items() if not (f"{section}.{k}" in AUTO_KEYS and v == AUTO)}
+        given = {k: v for k, v in table.items() if not (f"{section}.{k}" in AUTO_KEYS | OPT_IN_AUTO and v == AUTO)}
         auto -= {f"{section}.{k}" for k in given}
+        auto |= {f"{section}.{k}" for k, v in table.items() if f"{section}.{k}" in OPT_IN_AUTO and v == AUTO}
         sections[section] = _build_section(known[section], section, given, source)
     extra = tuple((k, v) for k, v in sections.items() if k != "vehicle" and k not in _BUILTIN)
     spec = ModelSpec(**{k: v for k, v in sections.items() if k == "vehicle" or k in _BUILTIN},
@@ -246,7 +249,7 @@ def _coerce(section: str, key: str, value: Any, default: Any, source: str) -> An
         ok = True
     if not ok:
         expected = f"a list of {type(default[0]).__name__}" if isinstance(default, tuple) else type(default).__name__
-        expected += ' or "auto"' if f"{section}.{key}" in AUTO_KEYS else ""
+        expected += ' or "auto"' if f"{section}.{key}" in AUTO_KEYS | OPT_IN_AUTO else ""
         raise SpecError(f"{where} must be {expected}, got {value!r}")
     return value
 
