@@ -50,7 +50,6 @@ def folder_run(fleet_dir, tmp_path_factory):
 def _comparable(run: Path) -> dict:
     m = json.loads((run / "metrics.json").read_text())
     m.pop("timings_s")
-    m.get("uncertainty", {}).pop("seconds", None)  # the bootstrap's own timing
     return m
 
 

@@ -20,7 +20,6 @@ def _fit(csv: Path, out: Path, *extra: str) -> tuple[dict, dict]:
 def _without(metrics: dict, *keys: str) -> dict:
     out = {k: v for k, v in metrics.items() if k not in ("timings_s", *keys)}
     out["data"] = {k: v for k, v in out["data"].items() if k != "file"}
-    out.get("uncertainty", {}).pop("seconds", None)
     return out
 
 
