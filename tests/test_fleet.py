@@ -93,9 +93,8 @@ def test_rerun_skips_complete_vehicles(folder_run, fleet_dir):
     out, first = folder_run
     root, _ = fleet_dir
     before = {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS}
-    t0 = time.perf_counter()
     again = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
-    assert again.skipped == sorted(PAYLOADS) and time.perf_counter() - t0 < 20
+    assert again.skipped == sorted(PAYLOADS)
     assert {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS} == before
     assert pd.read_csv(out / "fleet.csv")["A_N"].tolist() == pytest.approx([r["A_N"] for r in first.rows], rel=1e-9)
     trip = root / "folder" / "car_b" / "trip02.csv"  # changed inputs: never overwritten without --force

@@ -401,7 +401,8 @@ def gate_brake_window(gate: Mapping[str, Any], windows: Mapping[str, np.ndarray]
     if v.ndim != 3 or v.shape[1] < taps or b.ndim != 3 or b.shape[1] != taps:
         raise ExportError(f"fused evaluator: the gated brake needs '{name}' [batch, {taps}, 1] and "
                           f"'{gate['speed']}' with at least {taps} samples")
-    out[name] = b * np.clip(v[:, -taps:, :] / float(gate["speed_mps"]), 0.0, 1.0)
+    gated = b * np.clip(v[:, -taps:, :] / float(gate["speed_mps"]), 0.0, 1.0)
+    out[name] = gated.astype(np.asarray(windows[name]).dtype, copy=False)  # the caller's precision
     return out
 
 
