@@ -227,7 +227,7 @@ def test_external_cluster_by_address(fleet_dir, folder_run, tmp_path):
             except subprocess.TimeoutExpired:
                 p.kill()
     row = s.rows[0]
-    assert row["status"] == "ok" and row["in_fit_children"] is False  # dask worker processes are daemonic
+    assert row["status"] == "ok" and row["in_fit_children"] is False, row.get("error")  # dask worker processes are daemonic
     assert int(row["worker"].rsplit(":", 1)[1]) != os.getpid()
     a, b = _comparable(tmp_path / "ext" / "vehicles" / "car_a"), _comparable(folder_out / "vehicles" / "car_a")
     a["data"].pop("file"), b["data"].pop("file")

@@ -78,7 +78,6 @@ def test_toy_channel_in_the_spec_and_model_show(toy, tmp_path, capsys):
         spec_from_dict({"toy": {"gian": 1.0}})
 
 
-@pytest.mark.xfail(strict=False, reason="known open defect (issue 14): the fused plan of the toy channel disagrees with the graph by up to 0.09 m/s^2 since the brake motion gate landed")
 def test_toy_channel_enters_the_balance_phi_and_the_fused_plan(toy_vehicle):
     vm, series, ends, w = toy_vehicle
     out = run_graph(vm, w, float64=True)

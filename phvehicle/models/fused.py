@@ -12,6 +12,7 @@ against it (tests/test_parity.py): float64 agrees to ~1e-15 m/s^2, float32 withi
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 from pathlib import Path
@@ -438,10 +439,28 @@ def fused_model(vm: VehicleModel, dtype: torch.dtype = torch.float32, script: bo
     fused = FusedVehicle(fused_plan(_inference(vm)), dtype).eval()
     if script:
         try:
-            fused._scripted = torch.jit.script(fused)  # type: ignore[attr-defined]
+            fused._scripted = _script(fused)  # type: ignore[attr-defined]
         except Exception:  # noqa: BLE001 (scripting is an optimisation; eager works the same)
             fused._scripted = None  # type: ignore[attr-defined]
     return fused
+
+
+def _script(module: torch.nn.Module) -> torch.jit.ScriptModule:
+    """`torch.jit.script` with the cyclic garbage collector paused.
+
+    A Dask worker runs the fit in a task thread while its event loop runs in the main thread. A
+    collection triggered there could free an earlier ScriptModule while this thread is inside the
+    (re-entrant, not thread-safe) TorchScript compiler: a segfault in libtorch_cpu, measured on
+    `dask worker` processes. Collecting first and pausing the collector closes that window.
+    """
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        return torch.jit.script(module)
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def export_fused(vm: VehicleModel, folder: Path, name: str = "vehicle") -> Path:

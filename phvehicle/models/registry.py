@@ -70,7 +70,7 @@ class ChannelKind:
     backbone: bool = True  # part of a_FIR (eq. 21/38) and of stage 1; False: the residual
     port: bool = True  # part of the port input u_theta (eq. 15); False: the storage (grade) channel
     dissipative: bool = False  # v F_c >= 0 is certified (eq. 26): counted in the violations
-    regressor_windows: Callable[[ModelSpec], dict[str, int]] | None = None  # input -> samples for Phi_c
+    regressor_windows: Callable[[ModelSpec], dict[str, int]] | None = None  # input -> samples for Phi_c (exactly these reach `regressors`)
     regressors: Callable[[ModelSpec, Mapping[str, np.ndarray], Mapping[str, float]],
                          tuple[list[tuple[str, np.ndarray]], np.ndarray | None]] | None = None
     fold: Callable[[FoldContext], Fold] | None = None  # backbone kinds; the residual folds in `fused`
@@ -208,7 +208,7 @@ def _road_windows(spec: ModelSpec) -> dict[str, int]:
 
 
 def _road_regressors(spec, w, scales):
-    v = w["vel"][:, -1, 0] / scales["v_scale"]  # the newest sample (the gated brake widens the window)
+    v = w["vel"][:, -1, 0] / scales["v_scale"]
     return [(t, (v ** ROAD_POWER[t])[:, None]) for t in spec.road.terms], None
 
 

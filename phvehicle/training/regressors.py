@@ -45,15 +45,18 @@ def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[
                         ends: np.ndarray) -> Regression:
     """Phi_FIR and the fixed term at the window ends `ends` (eq. 40)."""
     kinds = [k for k in present(spec) if k.backbone]
+    wanted = {k.name: k.regressor_windows(spec) for k in kinds}
     sizes: dict[str, int] = {}
-    for k in kinds:
-        for name, n in k.regressor_windows(spec).items():
-            sizes[name] = max(sizes.get(name, 0), n)  # every kind reads the newest samples of one window
-    w = make_windows(series, sizes, ends)
+    for per_kind in wanted.values():
+        for name, n in per_kind.items():
+            sizes[name] = max(sizes.get(name, 0), n)
+    shared = make_windows(series, sizes, ends)
     cols: list[np.ndarray] = []
     blocks: dict[str, slice] = {}
     fixed = np.zeros(len(ends))
     for k in kinds:
+        # each kind sees the windows it asked for (the newest samples of the shared one), oldest first
+        w = {name: shared[name][:, shared[name].shape[1] - n:] for name, n in wanted[k.name].items()}
         pieces, fixed_c = k.regressors(spec, w, scales)
         for name, block in pieces:
             start = sum(c.shape[1] for c in cols)
