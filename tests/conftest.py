@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
+
+# BLAS threads as `phvehicle fit` and the fleet's Dask workers run them (PHVEHICLE_THREADS, default 1):
+# a multi-threaded BLAS changes stage 1's sums in the last digits, and tests compare runs bit for bit
+assert "numpy" not in sys.modules, "conftest must set the BLAS thread count before numpy loads"
+for _key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_key] = "1"
 
 import numpy as np
 import pytest

@@ -74,7 +74,6 @@ def test_every_vehicle_identified_and_tables_written(folder_run):
     assert not [p for p in (out / "vehicles").iterdir() if p.name.startswith(".")]
 
 
-@pytest.mark.xfail(strict=False, reason="known open defect (issue 12): stage-1 condition number and bootstrap intervals differ from the sequential fit in the 11th digit since the last rebases; parameters are compared separately")
 def test_results_identical_to_sequential_fit(folder_run, fleet_dir, tmp_path):
     """Each vehicle's run folder equals `phvehicle fit FOLDER/<vehicle>` (the CLI's own code path,
     with its in-fit child processes), timings aside."""
