@@ -1,0 +1,214 @@
+"""Validate a file's values: NaN/inf, speed, gear, brake, magnitudes and the unit consistency of vel and acc.
+
+Every refusal is a `DataError` naming the file, the column and the first offending CSV lines (`Rows`); what
+is repaired (sensor noise clipped, a filter transient kept) becomes a note. The rules are in `docs/data.md`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .schema import (
+    ALT_WINDOW_COLUMNS,
+    DT,
+    MAX_GEAR,
+    MAX_SPEED_MPS,
+    NEGATIVE_SPEED_NOISE,
+    TRUTH_PREFIX,
+    DataError,
+    first_rows,
+)
+
+ACC_TRANSIENT = 15.0  # m/s^2; larger |acc| is kept but reported (the benchmark's filter start-up transient)
+# Physically impossible magnitudes are refused (a corrupted field or a wrong unit), never fitted:
+MAX_ACC_MPS2 = 100.0  # about 10 g, 2.5 x the largest filter transient of the real benchmark
+MAX_ALTITUDE_M = 10_000.0  # |alt| of a road, in m (feet or a projected coordinate would exceed it)
+MAX_ALT_WINDOW_M = 1_000.0  # |alt1..alt21|: a local window relative to the current point
+MAX_ABS_VALUE = 1e12  # trq, brk (any unit) and true_* columns: beyond this a value is corrupted
+# Unit consistency of vel and acc: the slope of dv/dt against acc over one-second windows of motion
+UNIT_WINDOW = 20  # samples (1 s)
+UNIT_MIN_WINDOWS = 200  # fewer moving windows: too little to judge
+UNIT_MIN_CORRELATION = 0.9
+UNIT_BANDS = (  # slope band -> column, diagnosis (a slope near 1 is consistent)
+    (2.0, 2.5, "vel", "vel looks like mph; state the unit with --columns vel=<file column>:mph"),
+    (3.0, 4.3, "vel", "vel looks like km/h (or ft/s); state the unit with --columns vel=<file column>:kmh"),
+    (7.5, 12.5, "acc", "acc looks like it is in g; state the unit with --columns acc=<file column>:g"),
+    (0.2, 0.75, "time", "the time column runs too fast for vel and acc: check its unit or clock (or is acc in ft/s^2?)"),
+)
+GEAR_INTEGER_TOL = 1e-6
+
+
+@dataclass
+class Rows:
+    """Maps rows of the (possibly reduced) data back to CSV line numbers for messages."""
+
+    source: str
+    n_rows: int  # data rows read from the file
+    offset: int  # CSV line number of data row 0
+    kept: np.ndarray  # indices of the rows still present
+
+    def lines(self, mask: np.ndarray) -> str:
+        full = np.zeros(self.n_rows, dtype=bool)
+        full[self.kept[np.asarray(mask, dtype=bool)]] = True
+        return first_rows(full, offset=self.offset)
+
+
+def handle_invalid(
+    values: dict[str, np.ndarray], rows: Rows, drop_invalid: bool, notes: list[str]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Reject NaN/inf, or drop those rows and start a new segment after each dropped block.
+
+    Dropping updates `rows.kept`, so that later messages still name the original CSV lines.
+    """
+    invalid = {k: ~np.isfinite(v) for k, v in values.items()}
+    bad = np.logical_or.reduce(list(invalid.values()))
+    n = bad.size
+    if not bad.any():
+        return values, np.zeros(n, dtype=np.int64)
+    columns = sorted((k for k in values if invalid[k].any()), key=lambda k: int(np.argmax(invalid[k])))
+    if not drop_invalid:
+        first = columns[0]
+        also = f" (also in {', '.join(columns[1:])})" if len(columns) > 1 else ""
+        raise DataError(
+            f"{rows.source}: column '{first}': NaN/inf or empty value in {rows.lines(invalid[first])}{also}; "
+            f"fix the file or pass --drop-invalid (drop_invalid=True) to drop these rows"
+        )
+    kept = np.flatnonzero(~bad)
+    notes.append(
+        f"{rows.source}: dropped {int(bad.sum())} rows with NaN/inf ({rows.lines(bad)}; "
+        f"columns {', '.join(columns)}); each dropped block starts a new segment"
+    )
+    rows.kept = kept
+    segment = np.concatenate([[0], np.cumsum(np.diff(kept) > 1)]).astype(np.int64) if kept.size else kept
+    return {k: v[kept] for k, v in values.items()}, segment
+
+
+def check_values(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) -> None:
+    """Units and ranges of vel, gear, brk and acc (clips sensor noise in place)."""
+    if values["vel"].size == 0:
+        return
+    _check_speed(values, rows, notes)
+    if "gear" in values:
+        _check_gear(values["gear"], rows)
+    if "brk" in values:
+        _check_brake(values, rows)
+    _check_magnitudes(values, rows)
+    big = np.abs(values["acc"]) > ACC_TRANSIENT
+    if big.any():
+        notes.append(
+            f"{rows.source}: column 'acc': |acc| > {ACC_TRANSIENT:g} m/s^2 in {rows.lines(big)}, "
+            f"max {np.abs(values['acc']).max():.4g} m/s^2; kept as is (a filter start-up transient looks like this)"
+        )
+
+
+def _check_magnitudes(values: dict[str, np.ndarray], rows: Rows) -> None:
+    """Refuse values no drive log can hold (they would dominate every statistic and the fit)."""
+    for name, v in values.items():
+        if name == "acc":
+            limit, why = MAX_ACC_MPS2, "m/s^2 (about 10 g, no road vehicle accelerates like that: check the unit)"
+        elif name == "alt":
+            limit, why = MAX_ALTITUDE_M, "m (not a road altitude in m: feet? a projected coordinate?)"
+        elif name in ALT_WINDOW_COLUMNS:
+            limit, why = MAX_ALT_WINDOW_M, "m (not a local altitude window relative to the current point)"
+        elif name in ("trq", "brk") or name.startswith(TRUTH_PREFIX):
+            limit, why = MAX_ABS_VALUE, "(any unit: an implausibly large value, most likely a corrupted field)"
+        else:  # time, vel and gear have their own rules
+            continue
+        huge = np.abs(v) > limit
+        if huge.any():
+            worst = float(v[huge][np.argmax(np.abs(v[huge]))])
+            raise DataError(
+                f"{rows.source}: column '{name}': |value| above {limit:g} {why} in {rows.lines(huge)}, "
+                f"largest {worst:.4g}; fix or remove these rows"
+            )
+
+
+def _check_speed(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) -> None:
+    vel = values["vel"]
+    fast = vel > MAX_SPEED_MPS
+    if fast.any():
+        raise DataError(
+            f"{rows.source}: column 'vel': speed above {MAX_SPEED_MPS:g} m/s in {rows.lines(fast)}, "
+            f"max {vel.max():.4g}: looks like km/h; state the unit with --columns vel=<file column>:kmh"
+        )
+    reverse = vel < -NEGATIVE_SPEED_NOISE
+    if reverse.any():
+        raise DataError(
+            f"{rows.source}: column 'vel': negative speed below -{NEGATIVE_SPEED_NOISE:g} m/s in "
+            f"{rows.lines(reverse)}, min {vel.min():.4g}; the model needs forward speed >= 0"
+        )
+    noise = vel < 0
+    if noise.any():
+        notes.append(
+            f"{rows.source}: column 'vel': clipped small negative speed (>= -{NEGATIVE_SPEED_NOISE:g} m/s, "
+            f"sensor noise) to 0 in {rows.lines(noise)}"
+        )
+        values["vel"] = np.maximum(vel, 0.0)
+
+
+def _check_gear(gear: np.ndarray, rows: Rows) -> None:
+    fractional = np.abs(gear - np.round(gear)) > GEAR_INTEGER_TOL
+    if fractional.any():
+        raise DataError(
+            f"{rows.source}: column 'gear': non-integer gear in {rows.lines(fractional)}, "
+            f"first value {gear[fractional][0]:g}; gear must be an integer (0 = neutral)"
+        )
+    outside = (gear < 0) | (gear > MAX_GEAR)
+    if outside.any():
+        raise DataError(
+            f"{rows.source}: column 'gear': gear outside 0..{MAX_GEAR} in {rows.lines(outside)}, "
+            f"first value {int(gear[outside][0])}"
+        )
+
+
+def _check_brake(values: dict[str, np.ndarray], rows: Rows) -> None:
+    brk = values["brk"]
+    tol = max(1e-6 * float(np.abs(brk).max()), 1e-9)
+    negative = brk < -tol
+    if negative.any():
+        raise DataError(
+            f"{rows.source}: column 'brk': negative brake command in {rows.lines(negative)}, "
+            f"min {brk.min():.4g}; the brake signal must be >= 0"
+        )
+    values["brk"] = np.maximum(brk, 0.0)  # rounding noise within the tolerance
+
+
+def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) -> None:
+    """Refuse a speed (or acceleration) column whose unit disagrees with the other one.
+
+    Over one-second windows of motion the speed change must match the mean acceleration: a slope of
+    dv/dt against acc near 3.6 means vel is in km/h, near 9.81 that acc is in g (a correlation above
+    0.9 is required, so noisy or unrelated signals are left alone).
+    """
+    v, a = values["vel"], values["acc"]
+    t = values["time"] if "time" in values and v.size > 1 else np.arange(v.size) * DT
+    step = np.diff(t, append=t[-1] + DT) if v.size else np.zeros(0)
+    n = max(int(round(UNIT_WINDOW * DT / float(np.median(step)))), 1) if v.size else UNIT_WINDOW
+    if v.size <= n + UNIT_MIN_WINDOWS or segment.size != v.size:
+        return
+    k = np.arange(v.size - n)
+    ok = (segment[k] == segment[k + n]) & (v[k] > 1.0) & (v[k + n] > 1.0)
+    if int(ok.sum()) < UNIT_MIN_WINDOWS:
+        return
+    csum = np.concatenate(([0.0], np.cumsum(a * step)))  # the left Riemann integral of acc, in the file's time
+    span = t[k + n] - t[k]
+    x = ((csum[k + n] - csum[k]) / span)[ok]
+    y = ((v[k + n] - v[k]) / span)[ok]
+    x, y = x - x.mean(), y - y.mean()
+    sxx, syy = float(x @ x), float(y @ y)
+    if not (sxx > 0.0 and syy > 0.0):
+        return
+    slope, corr = float(x @ y) / sxx, float(x @ y) / np.sqrt(sxx * syy)
+    if corr < UNIT_MIN_CORRELATION:
+        return
+    for lo, hi, column, diagnosis in UNIT_BANDS:
+        if lo <= slope <= hi:
+            used = np.zeros(v.size, dtype=bool)
+            used[k[ok]] = True
+            raise DataError(
+                f"{rows.source}: column '{column}': the speed changes {slope:.3g} x as fast as the integral of "
+                f"'acc' (correlation {corr:.2f}, one-second windows of motion in {rows.lines(used)}); "
+                f"{diagnosis}"
+            )
