@@ -150,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="refit vehicles whose run folder is complete")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _data_options(p)
+    _protocol_options(p)
 
     p = sub.add_parser("evaluate", help="metrics and diagnostics of a trained run on new data",
                        description="Evaluate a run folder on a drive log (all moving samples).")

@@ -66,6 +66,10 @@ def test_every_vehicle_identified_and_tables_written(folder_run):
     trips = pd.read_csv(out / "trips.csv")
     assert len(trips) == 6 and trips["b_star"].notna().all() and trips["payload_kg"].notna().all()
     assert trips["outside_training_range"].between(0, 1).all()
+    for v, rows in trips.groupby("vehicle"):  # each trip's b* is the one its fit used, with its interval
+        per_trip = json.loads((out / "vehicles" / v / "metrics.json").read_text())["bias"]["per_trip"]
+        assert rows["b_star"].tolist() == pytest.approx([t["b_star"] for t in per_trip], rel=1e-9)
+        assert (rows["b_star_lo"] <= rows["b_star"]).all() and (rows["b_star"] <= rows["b_star_hi"]).all()
     md = (out / "fleet.md").read_text()
     assert "figures/road_load.png" in md and "figures/payload.png" in md
     assert (out / "figures" / "road_load.png").stat().st_size > 10_000
@@ -263,3 +267,16 @@ def test_manifest_paths_are_relative_to_the_manifest(tmp_path):
     assert [t.path for t in van.trips] == [tmp_path / "trips/t1.csv", Path("/abs/t2.csv")]
     assert [t.reference for t in van.trips] == [True, False] and van.columns == "vel=Speed,brk=none"
     assert car.name == "car" and car.mass_kg is None
+
+
+
+def test_bad_split_is_one_line_exit_2(tmp_path, capsys):
+    """The fit's protocol options reach the fleet, and are checked before any cluster starts."""
+    from phvehicle.cli import main
+
+    (tmp_path / "m.csv").write_text("vehicle,path\ncar,a.csv\n")
+    assert main(["fleet", str(tmp_path / "m.csv"), "--out", str(tmp_path / "out"), "--quiet",
+                 "--split", "fraction:2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "fraction:2" in err, err
+    assert not (tmp_path / "out").exists()

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from phvehicle.datasets.preprocessing import estimate_bias
+from phvehicle.datasets.preprocessing import TripBias
 from phvehicle.datasets.windows import valid_ends
 from phvehicle.fleet.loading import TripRange
 from phvehicle.fleet.payload import TripGain, payloads, trip_gain
@@ -19,7 +19,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
     """Per-trip rows of `trips.csv` for a fitted vehicle (pooled model, each trip on its own)."""
     prep, vm = result.prep, result.model
     drive = prep.drive
-    v, a = drive.column("vel"), drive.column("acc")
+    v = drive.column("vel")
     seg = drive.frame["segment"].to_numpy()
     moving = v >= result.config.min_speed_mps
     ends = valid_ends(seg, result.ends.history, moving)
@@ -30,7 +30,9 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
     outside = np.any(np.array(list(flags.values())), axis=0) if flags else None
     gains: list[TripGain] = []
     rows = []
-    for t in trips:
+    # eq. (35) per trip as the fit used it (metrics.json bias.per_trip), in the trips' order
+    bias = list(prep.trip_bias) if len(prep.trip_bias) == len(trips) else [None] * len(trips)
+    for t, b in zip(trips, bias):
         pick = (ends >= t.start) & (ends < t.stop)
         sub = {k: np.asarray(x)[pick] for k, x in out.items()}
         e = ends[pick]
@@ -43,7 +45,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
             "file": t.file,
             "km": float(prep.s[t.stop - 1] - prep.s[t.start]) / 1000.0,
             "samples": t.stop - t.start,
-            "b_star": estimate_bias(a[t.start:t.stop], v[t.start:t.stop], drive.dt, np.ones(t.stop - t.start, bool)),
+            **_b_star(result, b, len(trips)),
             "reference": t.reference,
             "rmse_val": ev.rmse(sub["a_hat"][val], prep.acc_bar[e][val]) if val.any() else None,
             "val_windows": int(val.sum()),
@@ -55,6 +57,15 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
         row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_se": _se(g.replicates), **d,
                     "payload_reference": label})
     return rows
+
+
+def _b_star(result: FitResult, b: TripBias | None, n_trips: int) -> dict[str, Any]:
+    """The trip's b* from the fit (the given b* when the user set one) with its bootstrap interval where it has one."""
+    unc = result.uncertainty
+    key = "b_star" if n_trips == 1 or b is None else f"b_star[{b.trip}]"
+    iv = unc.intervals.get(key) if unc is not None else None
+    return {"b_star": b.b_star if b is not None else result.prep.bias.b_star, "b_star_basis": b.basis if b else "given",
+            "b_star_se": iv.se if iv else None, "b_star_lo": iv.lo if iv else None, "b_star_hi": iv.hi if iv else None}
 
 
 def _se(replicates: np.ndarray) -> float | None:
