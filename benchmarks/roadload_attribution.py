@@ -1,0 +1,60 @@
+"""Where the fair simulator's road-load bias comes from: the fit's stage 1 (default protocol, its
+bootstrap intervals) on one scenario with groups of effects switched off (`simulate(off=...)`).
+
+Each row simulates the same seed with the named effects off, so the difference between rows is what
+those effects do to A and C. The effects keep their documented sizes; nothing is tuned here.
+
+    PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/roadload_attribution.py --seed 7 --minutes 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+CASES: dict[str, tuple[str, ...]] = {
+    "all effects": (),
+    "no accessory load": ("accessory",),
+    "no accessory load, no gearbox drag": ("accessory", "gearbox_drag"),
+    "no unobservable disturbance": ("accessory", "gearbox_drag", "wind", "cornering", "tyre_warmup"),
+}
+
+
+def stage1_road_load(folder: Path, replicates: int) -> tuple[dict, dict]:
+    """A and C of the fit's final stage 1 on a simulated folder, and the truth."""
+    from phvehicle.datasets.io import load_drive
+    from phvehicle.models.spec import load_spec
+    from phvehicle.training import pipeline
+    from phvehicle.training.config import TrainConfig
+
+    cfg = TrainConfig(bootstrap_replicates=replicates)
+    s = pipeline._setup(load_drive(folder / "drive.csv"), load_spec(None), cfg)
+    values, res = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
+    u = pipeline._uncertainty(s.spec, s.prep, s.ends.train, cfg, s.template, values, res)
+    return u.intervals, json.loads((folder / "truth.json").read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="sedan", choices=["sedan", "ev", "track"])
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--minutes", type=float, default=50.0)
+    ap.add_argument("--replicates", type=int, default=200)
+    args = ap.parse_args()
+    from phvehicle.datasets.simulator import simulate, write_simulation
+
+    print("| effects switched off | A [N] (95 % interval) | C [N/(m/s)²] (95 % interval) |\n|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, off in CASES.items():
+            folder = Path(tmp) / str(len(off))
+            write_simulation(simulate(args.seed, args.minutes, args.scenario, off=off), folder)
+            iv, truth = stage1_road_load(folder, args.replicates)
+            a, c = iv["road_load_A_N"], iv["road_load_C_N_per_mps2"]
+            print(f"| {name} | {a.value:.0f} ({a.lo:.0f}-{a.hi:.0f}) | {c.value:.3f} ({c.lo:.3f}-{c.hi:.3f}) |", flush=True)
+    print(f"| truth | {truth['road_load_A_N']:.0f} | {truth['road_load_C_N_per_mps2']:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
