@@ -22,7 +22,8 @@ from phvehicle.models.spec import load_spec, spec_from_dict
 from phvehicle.models.vehicle import TARGET, build_vehicle
 
 SPECS = {
-    "default": None,
+    "default": None,  # the motion-gated brake (eq. 31 amended: taps count with clip(v / v_g, 0, 1))
+    "brake_ungated": {"brake": {"motion_gate": False}},  # the paper's eq. (31) exactly
     "brake_off": {"brake": {"enabled": False}},
     "local_window_grade": {"grade": {"mode": "local_window"}},
     "single_gear": {"drive": {"gears": [1]}},
