@@ -49,7 +49,7 @@ class _TrainingReached(BaseException):
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.name)
 def test_corrupted_file_through_fit(case, case_dir, tmp_path, capsys, monkeypatch):
     """Invalid files fail before training; accepted ones reach training (stubbed here: one real fit of
-    the accepted format corruptions is `test_accepted_corruptions_fit_like_the_clean_file`)."""
+    the accepted format corruptions is in `test_processes.py`)."""
     import phvehicle.training.pipeline as pipeline
 
     reached = []

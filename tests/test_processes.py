@@ -30,15 +30,16 @@ def clean_drive(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def cli_runs(clean_drive, tmp_path_factory) -> dict[str, Path]:
-    """Three `phvehicle fit --no-blackbox` processes, started together: the clean drive twice ("a", "b")
-    and the combined format corruption of the same drive ("messy", with --columns)."""
+    """Two `phvehicle fit --no-blackbox` processes, started together: the clean drive ("clean") and the
+    combined format corruption of the same drive ("messy", with --columns), which loads to exactly the
+    clean file's frame (`test_bad_input.py`, "all of the above at once")."""
     root = tmp_path_factory.mktemp("cli_runs")
     content, args = everything_at_once(pd.read_csv(clean_drive))
     messy = root / "messy_data" / "drive.csv"
     messy.parent.mkdir()
     messy.write_bytes(content)
     shutil.copy(clean_drive.parent / "truth.json", messy.parent / "truth.json")
-    jobs = {"a": [clean_drive], "b": [clean_drive], "messy": [messy, *args]}
+    jobs = {"clean": [clean_drive], "messy": [messy, *args]}
     procs = {name: subprocess.Popen([sys.executable, "-m", "phvehicle.cli", "fit", *map(str, argv), "--out",
                                      str(root / name), "--no-blackbox", "--quiet"], stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO)
@@ -50,38 +51,36 @@ def cli_runs(clean_drive, tmp_path_factory) -> dict[str, Path]:
     return {name: root / name for name in jobs}
 
 
-def _comparable(metrics: dict) -> dict:
-    m = dict(metrics)
-    m.pop("timings_s")
-    m["data"] = {k: v for k, v in m["data"].items() if k != "file"}
-    return m
+def _without_source(metrics_or_state: dict) -> dict:
+    """Everything but the timings and the names of the input (file, column map)."""
+    out = {k: v for k, v in metrics_or_state.items() if k != "timings_s"}
+    if "file" in out.get("data", {}):  # metrics.json
+        out["data"] = {k: v for k, v in out["data"].items() if k != "file"}
+    else:  # model/state.json: how to read the input again
+        out.pop("data", None)
+    return out
 
 
-def _state(run: Path) -> dict:
-    return json.loads((run / "model" / "state.json").read_text())
+def _read(run: Path, name: str) -> dict:
+    return json.loads((run / name).read_text())
 
 
-def test_two_runs_are_identical(cli_runs):
-    """Same data, spec and seed in two processes: metrics.json (timings excluded) and every parameter
-    of model/state.json are equal exactly, and so are the nnodely model and the exports."""
-    a, b = (json.loads((cli_runs[r] / "metrics.json").read_text()) for r in ("a", "b"))
-    a.pop("timings_s"), b.pop("timings_s")
-    assert a == b
-    sa, sb = _state(cli_runs["a"]), _state(cli_runs["b"])
+def test_two_processes_identify_the_same_drive_identically(cli_runs):
+    """Two processes at once, one reading the clean file and one its messy copy (`;`, decimal comma, BOM,
+    odd and unicode names, CRLF, extra columns, blank lines) that loads to the same frame: metrics.json and
+    model/state.json are equal exactly (timings and input names aside), every parameter float by float, and
+    the nnodely model, the standalone export and the training history byte for byte. This is the
+    cross-process reproducibility check and the accepted-corruption check in one pair of fits."""
+    clean, messy = cli_runs["clean"], cli_runs["messy"]
+    assert _without_source(_read(clean, "metrics.json")) == _without_source(_read(messy, "metrics.json"))
+    sa, sb = _read(clean, "model/state.json"), _read(messy, "model/state.json")
     assert sa["parameters"].keys() == sb["parameters"].keys()
     for name in sa["parameters"]:
         assert sa["parameters"][name] == sb["parameters"][name], name  # exact, float by float
-    assert sa == sb
+    assert _without_source(sa) == _without_source(sb)
     for f in ("model/vehicle.json", "export/vehicle.py", "training_history.csv"):
-        assert (cli_runs["a"] / f).read_bytes() == (cli_runs["b"] / f).read_bytes(), f
+        assert (clean / f).read_bytes() == (messy / f).read_bytes(), f
 
-
-def test_accepted_corruptions_fit_like_the_clean_file(cli_runs):
-    """The combined format corruption (`;`, decimal comma, BOM, odd and unicode names, CRLF, extra
-    columns, blank lines) identifies exactly the clean file's parameters and metrics."""
-    a, c = (json.loads((cli_runs[r] / "metrics.json").read_text()) for r in ("a", "messy"))
-    assert _comparable(a) == _comparable(c)
-    assert _state(cli_runs["a"])["parameters"] == _state(cli_runs["messy"])["parameters"]
 
 def _children(pid: int) -> list[int]:
     try:
@@ -126,9 +125,9 @@ def test_sigint_mid_fit_leaves_no_partial_files(cli_runs, clean_drive, tmp_path)
     """SIGINT while `fit --force` would replace an earlier run: exit 130 within seconds, one line, the
     earlier run byte-for-byte intact, no staging folder, no metrics.json anywhere new."""
     earlier = tmp_path / "earlier"
-    shutil.copytree(cli_runs["a"], earlier)
+    shutil.copytree(cli_runs["clean"], earlier)
     sibling = tmp_path / "sibling"
-    shutil.copytree(cli_runs["a"], sibling)
+    shutil.copytree(cli_runs["clean"], sibling)
     before = tree_digest(earlier)
     p, elapsed, _ = _interrupt_fit(clean_drive, earlier, signal.SIGINT, ["--force", "--no-blackbox"])
     print(f"\nSIGINT: exit {p.returncode} {elapsed:.1f} s after the signal")

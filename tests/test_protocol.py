@@ -29,8 +29,9 @@ def drive_frame(short_drive_dir) -> pd.DataFrame:
 
 
 @pytest.mark.slow
-def test_validation_acc_never_reaches_the_fit(short_drive_dir, drive_frame, tmp_path):
-    """acc perturbed on the validation samples: parameters, selected epoch, b* and scales bit-identical."""
+def test_validation_acc_never_reaches_the_fit(short_drive_dir, drive_frame, fitted_run, tmp_path):
+    """acc perturbed on the validation samples: parameters, selected epoch, b* and scales bit-identical to
+    the shared run of the unchanged drive (the black box, which that run also trains, touches none of them)."""
     from phvehicle.datasets.io import load_drive
     from phvehicle.datasets.preprocessing import prepare
 
@@ -39,9 +40,8 @@ def test_validation_acc_never_reaches_the_fit(short_drive_dir, drive_frame, tmp_
     assert 1000 < val.sum() < len(val)
     changed = drive_frame.copy()
     changed.loc[val, "acc"] += np.random.default_rng(0).normal(0.0, 0.5, int(val.sum()))
-    for name, frame in (("same", drive_frame), ("changed", changed)):
-        frame.to_csv(tmp_path / f"{name}.csv", index=False)
-    m0, s0 = _fit(tmp_path / "same.csv", tmp_path / "a", "--no-blackbox")
+    changed.to_csv(tmp_path / "changed.csv", index=False)
+    m0, s0 = (json.loads((fitted_run / f).read_text()) for f in ("metrics.json", "model/state.json"))
     m1, s1 = _fit(tmp_path / "changed.csv", tmp_path / "b", "--no-blackbox")
     assert s1["parameters"] == s0["parameters"]
     assert s1["scales"] == s0["scales"] and s1["b_star"] == s0["b_star"]

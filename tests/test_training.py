@@ -131,7 +131,10 @@ def test_projected_gradient_keeps_constraints_every_step():
     assert np.all(fresh.parameter_values()["wd_g0"] == 0)
 
 
-def _stage2_setup(short_drive_dir):
+@pytest.fixture(scope="module")
+def stage2_setup(short_drive_dir):
+    """The short drive prepared, its protocol ends and a stage-1 backbone (plain least squares: the stage-2
+    tests below hold over any backbone), shared by the tests that train or rebuild the residual."""
     from phvehicle.datasets.io import load_drive
     from phvehicle.datasets.preprocessing import prepare
     from phvehicle.training.pipeline import _stage1, protocol_ends
@@ -140,15 +143,15 @@ def _stage2_setup(short_drive_dir):
     spec = load_spec()
     vm = build_vehicle(spec, prep.scales)
     ends = protocol_ends(prep, max(vm.windows.values()), 1.0)
-    values, _ = _stage1(spec, prep, ends.fit, TrainConfig(), vm, None)
+    values, _ = _stage1(spec, prep, ends.fit, TrainConfig(stage1="lsq"), vm, None)
     return spec, prep, ends, values
 
 
-def test_stage2_trains_only_the_residual(short_drive_dir):
+def test_stage2_trains_only_the_residual(stage2_setup):
     from phvehicle.models.features import FeatureMap
     from phvehicle.training import stage2
 
-    spec, prep, ends, values = _stage2_setup(short_drive_dir)
+    spec, prep, ends, values = stage2_setup
     vm = build_vehicle(spec, prep.scales, values)
     before = vm.parameter_values()
     out0 = run_graph(vm, graph_windows(vm, prep.series(), ends.fit))
@@ -170,7 +173,7 @@ def test_stage2_trains_only_the_residual(short_drive_dir):
     assert np.mean((out1["a_hat"] - y) ** 2) < np.mean((out0["a_hat"] - y) ** 2)
 
 
-def test_frozen_graph_equals_the_full_graph(short_drive_dir):
+def test_frozen_graph_equals_the_full_graph(stage2_setup):
     """Stage 2's graph over z_k and a_FIR computes the full vehicle graph's a_res and a_hat, and its
     losses, at the same parameter values (the first layer stacked); the stacking round-trips."""
     import torch
@@ -179,7 +182,7 @@ def test_frozen_graph_equals_the_full_graph(short_drive_dir):
     from phvehicle.models.frozen import build_frozen
     from phvehicle.training import stage2
 
-    spec, prep, ends, values = _stage2_setup(short_drive_dir)
+    spec, prep, ends, values = stage2_setup
     vm = build_vehicle(spec, prep.scales, values)
     vals = random_params(vm, 3)
     vals = {k: v + (0.1 * np.random.default_rng(4).normal(size=v.shape) if k.startswith("res_W1_") else 0) for k, v in vals.items()}
@@ -266,7 +269,8 @@ def test_parallel_and_sequential_protocols_are_identical(tmp_path):
     kept = ("payload", "turbo", "rate_limit", "efficiency_asymmetry", "brake_fade")
     csv, _ = write_simulation(simulate(11, 8.0, off=[e for e in EFFECTS if e not in kept]), tmp_path)
     drive, spec = load_drive(csv), load_spec()
-    cfg = replace(TrainConfig(), max_epochs=12, patience=4)
+    # stage 1 by plain least squares: what is compared is stage 2's protocol, over whatever backbone
+    cfg = replace(TrainConfig(), max_epochs=12, patience=4, stage1="lsq")
     par = fit(drive, spec, cfg, blackbox=False, parallel=True)
     seq = fit(drive, spec, cfg, blackbox=False, parallel=False)
     assert par.selected_epoch == seq.selected_epoch >= 1

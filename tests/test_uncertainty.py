@@ -159,9 +159,12 @@ def test_fit_run_reports_intervals_flags_and_figure(fitted_run):
     assert m["timings_s"]["bootstrap"] > 0
 
 
-def test_robust_weights_are_carried_into_the_cell_sums(default_fit):
+def test_robust_weights_are_carried_into_the_cell_sums(default_fit, monkeypatch):
+    """Any weights the IRLS ends with: its last solve and the cell sums at those weights agree (two
+    reweightings give weights below 1 on the 50-minute drive; converging changes nothing here)."""
     from phvehicle.training import robust
 
+    monkeypatch.setattr(robust, "MAX_ITER", 2)
     prep, ends, infos, regf = default_fit.prep, default_fit.ends, default_fit.infos, default_fit.regf
     lam = TrainConfig().lambda_fir
     res = robust.solve_irls_blocks(regf, ends, prep.acc_bar[ends], infos, lam, "huber")
