@@ -61,10 +61,16 @@ def _protocol_options(p: argparse.ArgumentParser) -> None:
         "a = dv/dt + g h'), auto (default: estimated from the data, see docs/data.md); needs an altitude column"))
 
 
-def _training_options(p: argparse.ArgumentParser) -> None:
-    """The protocol options `fit` and `fleet` share (TrainConfig fields)."""
+def _identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
+    """The options `fit` and `fleet` share: the model, the mass, the training protocol (TrainConfig fields),
+    reruns, progress, how to read the data and the split; `fleet` applies the first two to vehicles without
+    their own."""
     from phvehicle.training.config import STAGE1_SOLVERS, TrainConfig
 
+    p.add_argument("--model", type=Path, help="model TOML for vehicles without their own (default: default.toml)"
+                   if fleet else "model TOML (default: the packaged default.toml)")
+    p.add_argument("--mass", type=float, help="mass in kg for vehicles without a manifest mass_kg"
+                   if fleet else "vehicle mass in kg (overrides [vehicle] mass_kg)")
     p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
     p.add_argument("--acc-lag", default=TrainConfig.acc_lag, metavar="auto|off|SECONDS",
                    help="delay of the acceleration behind dv/dt: estimated and removed when >= 2 samples (auto, "
@@ -78,6 +84,21 @@ def _training_options(p: argparse.ArgumentParser) -> None:
                    help="stage-1 block-bootstrap replicates for the intervals (default 200; 0 = off)")
     p.add_argument("--block-km", type=_positive, default=1.0, metavar="KM",
                    help="bootstrap block length in km of road (default 1.0, see docs/uncertainty.md)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar" if fleet else "no progress output")
+    p.add_argument("--force", action="store_true", help="refit vehicles whose run folder is complete"
+                   if fleet else "replace an existing run folder")
+    _data_options(p)
+    _protocol_options(p)
+
+
+def _run_parser(sub: Any, name: str, summary: str, description: str, data: bool) -> argparse.ArgumentParser:
+    """A command that reads a run folder written by `fit` (and, with `data`, a drive log with the data options)."""
+    p = sub.add_parser(name, help=summary, description=description)
+    p.add_argument("run", type=Path, help="run folder written by fit")
+    if data:
+        p.add_argument("data", type=Path, help="drive log")
+        _data_options(p)
+    return p
 
 
 def _train_config(args: argparse.Namespace) -> Any:
@@ -125,14 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="identify a vehicle with the two-stage protocol (the main job)",
                        description="Identify a drive (default: the embedded synthetic benchmark) into a run folder.")
     p.add_argument("data", type=Path, nargs="?", help="drive log (default: the embedded synthetic drive)")
-    p.add_argument("--model", type=Path, help="model TOML (default: the packaged default.toml)")
-    p.add_argument("--mass", type=float, help="vehicle mass in kg (overrides [vehicle] mass_kg)")
     p.add_argument("--out", type=Path, help="run folder (default: runs/<timestamp>)")
-    _training_options(p)
-    p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--force", action="store_true", help="replace an existing run folder")
-    _data_options(p)
-    _protocol_options(p)
+    _identification_options(p, fleet=False)
 
     p = sub.add_parser("fleet", help="identify many vehicles (one Dask task each) with payload per trip",
                        description="Identify every vehicle of a manifest or folder on Dask distributed: a "
@@ -144,32 +159,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="fleet folder (tables, fleet.md, vehicles/<vehicle>/)")
     p.add_argument("--workers", type=int, help="LocalCluster worker processes (default: what the machine holds)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on an existing Dask cluster")
-    p.add_argument("--model", type=Path, help="model TOML for vehicles without their own (default: default.toml)")
-    p.add_argument("--mass", type=float, help="mass in kg for vehicles without a manifest mass_kg")
-    _training_options(p)
-    p.add_argument("--force", action="store_true", help="refit vehicles whose run folder is complete")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _data_options(p)
-    _protocol_options(p)
+    _identification_options(p, fleet=True)
 
-    p = sub.add_parser("evaluate", help="metrics and diagnostics of a trained run on new data",
-                       description="Evaluate a run folder on a drive log (all moving samples).")
-    p.add_argument("run", type=Path, help="run folder written by fit")
-    p.add_argument("data", type=Path, help="drive log")
+    p = _run_parser(sub, "evaluate", "metrics and diagnostics of a trained run on new data",
+                    "Evaluate a run folder on a drive log (all moving samples).", data=True)
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    _data_options(p)
 
-    p = sub.add_parser("predict", help="per-sample acceleration and channel forces of a run on data",
-                       description="Write a CSV with a_hat and every channel force [N] per sample.")
-    p.add_argument("run", type=Path, help="run folder written by fit")
-    p.add_argument("data", type=Path, help="drive log")
+    p = _run_parser(sub, "predict", "per-sample acceleration and channel forces of a run on data",
+                    "Write a CSV with a_hat and every channel force [N] per sample.", data=True)
     p.add_argument("--out", type=Path, required=True, help="output CSV file")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    _data_options(p)
 
-    p = sub.add_parser("export", help="export a run's model to standalone torch, ONNX or nnodely JSON",
-                       description="Export the inference model of a run folder.")
-    p.add_argument("run", type=Path, help="run folder written by fit")
+    p = _run_parser(sub, "export", "export a run's model to standalone torch, ONNX or nnodely JSON",
+                    "Export the inference model of a run folder.", data=False)
     p.add_argument("--format", choices=["torch", "onnx", "json", "fused"], required=True,
                    help="export format (fused: the folded TorchScript evaluator for MPC and large batches)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
