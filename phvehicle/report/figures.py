@@ -145,10 +145,9 @@ def _rmse(pred: np.ndarray | None, target: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e * e))) if len(e) else float("nan")
 
 
-def _rmse_label(name: str, pred: np.ndarray | None, target: np.ndarray, v: np.ndarray | None = None,
-                min_speed: float = 1.0) -> str:
-    """Legend label with the RMSE over the moving samples (v >= min_speed), as in metrics.json."""
-    if pred is not None and v is not None and len(v) == len(target):
+def _rmse_label(name: str, pred: np.ndarray | None, target: np.ndarray, v: np.ndarray, min_speed: float) -> str:
+    """Legend label with the RMSE over the moving samples (v >= the run's min_speed_mps), as in metrics.json."""
+    if pred is not None and len(v) == len(target):
         moving = np.asarray(v) >= min_speed
         pred, target = np.asarray(pred)[moving], np.asarray(target)[moving]
     r = _rmse(pred, target)
