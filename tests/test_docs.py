@@ -184,3 +184,15 @@ def test_code_references_resolve(page):
                 continue  # the metrics.json block `stage1.<key>`, not the module
             bad.append(token)
     assert not bad, f"docs/{page} names code that does not exist: {bad}"
+
+
+def test_tests_named_in_the_docs_exist():
+    """Every `test_...` a page or the README names is a test file or a test function of the suite."""
+    tests = REPO / "tests"
+    defined = {p.stem for p in tests.glob("test_*.py")}
+    for path in tests.glob("*.py"):
+        defined |= set(re.findall(r"^\s*def (test_\w+)", path.read_text(encoding="utf-8"), re.M))
+    pages = [*sorted(DOCS.glob("*.md")), REPO / "README.md"]
+    named = {(p.name, n) for p in pages for n in re.findall(r"\b(test_\w+)", p.read_text(encoding="utf-8"))}
+    missing = sorted((page, n) for page, n in named if n not in defined)
+    assert not missing, f"the docs name tests that do not exist: {missing}"
