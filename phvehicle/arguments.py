@@ -130,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", type=Path, nargs="?", help="drive log (default: the embedded synthetic drive)")
     p.add_argument("--out", type=Path, help="run folder (default: runs/<timestamp>)")
     identification_options(p, fleet=False)
+    p.add_argument("--residual-bound", metavar="auto|B", help=(
+        "residual bound B in m/s^2 (overrides [residual] bound_mps2); auto: the paper's 0.45 or a bound scaled "
+        "with the backbone's error, whichever wins on the monitor segment (docs/model.md)"))
 
     p = sub.add_parser("fleet", help="identify many vehicles (one Dask task each) with payload per trip",
                        description="Identify every vehicle of a manifest or folder on Dask distributed: a "

@@ -221,6 +221,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     spec = load_spec(spec_path)
     if args.mass is not None:
         spec = spec.with_mass(args.mass)
+    if args.residual_bound is not None:
+        spec = spec.with_bound(args.residual_bound)
     cfg = train_config(args)
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,

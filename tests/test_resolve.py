@@ -90,3 +90,54 @@ def test_fit_without_spec_on_a_log_without_gear_and_brake(short_drive_dir, tmp_p
     assert set(p["flag_outside_training_range"].unique()) <= {0, 1}
     fast_rows = p["vel"] > v_hi
     assert fast_rows.any() and p.loc[fast_rows, "flag_outside_training_range"].eq(1).all()
+
+
+def test_auto_bound_candidates_are_the_paper_bound_and_the_ratio_bound():
+    from phvehicle.models.resolve import bound_candidates, bound_spec
+
+    auto_b = spec_from_dict({"residual": {"bound_mps2": "auto"}})
+    assert bound_candidates(load_spec(), 0.3) == (0.45,)  # an explicit bound is the only candidate
+    assert bound_candidates(auto_b, 0.05) == (0.45,)  # the ratio bound is 0.45 itself
+    assert bound_candidates(auto_b, 0.11) == (0.45,)  # within 10 % of it: no second selection
+    lo, hi = bound_candidates(auto_b, 0.3)
+    assert lo == 0.45 and abs(hi - 0.45 * 0.3 / 0.1087) < 1e-12
+    chosen = bound_spec(auto_b, hi)
+    assert chosen.residual.bound_mps2 == hi and "residual.bound_mps2" not in chosen.auto
+
+
+def test_auto_bound_is_chosen_on_the_monitor_segment(short_drive_dir, tmp_path):
+    """A speed-dependent force of 1.2 m/s^2 amplitude that no backbone channel can represent: with
+    bound_mps2 = "auto" the epoch selection runs for both bounds and the monitor prefers the larger one,
+    which then beats the backbone alone on validation (the paper's 0.45 cannot reach the force)."""
+    from phvehicle.training import pipeline
+    from phvehicle.training.config import TrainConfig
+
+    frame = pd.read_csv(short_drive_dir / "drive.csv")
+    frame["acc"] = frame["acc"] + 1.2 * np.sin(frame["vel"] / 2.0)
+    csv = tmp_path / "drive.csv"
+    frame.to_csv(csv, index=False)
+    drive = load_drive(csv)
+    spec = spec_from_dict({"residual": {"bound_mps2": "auto"}})
+    cfg = TrainConfig(max_epochs=40, patience=40, bootstrap_replicates=0)
+    res = pipeline.fit(drive, spec, cfg, blackbox=False, parallel=False)
+    note = next(n for n in res.notes if "chosen on the monitor segment" in n)
+    losses = [float(x.split(": ")[1].rstrip(")")) for x in note.split("epoch ")[1].split(", ")]
+    assert len(losses) == 2 and losses[1] < losses[0], note
+    assert res.spec.residual.bound_mps2 > 0.9 and res.spec.resolved
+    assert res.selected_epoch > 0
+
+
+def test_residual_bound_option_overrides_the_spec():
+    spec = load_spec()
+    assert "residual.bound_mps2" in spec.with_bound("auto").auto
+    fixed = spec_from_dict({"residual": {"bound_mps2": "auto"}}).with_bound("0.8")
+    assert fixed.residual.bound_mps2 == 0.8 and "residual.bound_mps2" not in fixed.auto
+    for bad in ("-1", "inf", "big", "11"):
+        with pytest.raises(SpecError, match="--residual-bound"):
+            spec.with_bound(bad)
+
+
+def test_residual_bound_option_refuses_bad_values_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["fit", "--residual-bound", "huge", "--out", str(out), "--quiet"]) == 2
+    assert "--residual-bound" in capsys.readouterr().err and not out.exists()

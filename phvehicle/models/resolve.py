@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from phvehicle.datasets.schema import DataError, Drive
-from phvehicle.models.spec import RESIDUAL_FEATURES, ModelSpec, auto_bound
+from phvehicle.models.spec import PAPER_BOUND_MPS2, RESIDUAL_FEATURES, ModelSpec, auto_bound
 
 SINGLE_SPEED = (1,)
 
@@ -106,3 +106,21 @@ def resolve_bound(spec: ModelSpec, rmse_backbone: float) -> tuple[ModelSpec, str
     note = (f"residual bound B = {b:.3f} m/s^2 (\"auto\": the paper's 0.45 scaled by this backbone's fit RMSE "
             f"{rmse_backbone:.4f} / the paper's 0.1087, never below 0.45)")
     return spec.replace(residual=res, auto=spec.auto - {"residual.bound_mps2"}), note
+
+
+AUTO_BOUND_MIN_RATIO = 1.1  # a ratio bound within 10 % of the paper's is not worth a second epoch selection
+
+
+def bound_candidates(spec: ModelSpec, rmse_backbone: float) -> tuple[float, ...]:
+    """The residual bounds `bound_mps2 = "auto"` chooses between on the monitor segment: the paper's 0.45 and
+    the ratio bound `spec.auto_bound` when it is at least AUTO_BOUND_MIN_RATIO times larger; an explicit bound
+    is the only candidate."""
+    if "residual.bound_mps2" not in spec.auto:
+        return (spec.residual.bound_mps2,)
+    b = auto_bound(rmse_backbone)
+    return (PAPER_BOUND_MPS2, b) if b >= AUTO_BOUND_MIN_RATIO * PAPER_BOUND_MPS2 else (PAPER_BOUND_MPS2,)
+
+
+def bound_spec(spec: ModelSpec, bound: float) -> ModelSpec:
+    """`spec` with the residual bound resolved to `bound`."""
+    return spec.replace(residual=replace(spec.residual, bound_mps2=float(bound)), auto=spec.auto - {"residual.bound_mps2"})

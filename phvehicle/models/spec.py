@@ -6,6 +6,7 @@ in `vehicle.py` follows it. It is validated once, when loaded, with one-line `Sp
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass, field, fields
@@ -149,6 +150,18 @@ class ModelSpec:
             raise SpecError(f"--mass must be in (0, {MAX_MASS_KG:g}] kg, got {mass_kg}")
         vehicle = VehicleSpec(mass_kg=float(mass_kg), sample_time_s=self.vehicle.sample_time_s, n_h=self.n_h)
         return _replace(self, vehicle=vehicle)
+
+    def with_bound(self, bound: str | float) -> "ModelSpec":
+        """A copy with another residual bound (`--residual-bound`): a number in m/s^2 or "auto"."""
+        if str(bound).strip().lower() == AUTO:
+            return _replace(self, auto=self.auto | {"residual.bound_mps2"})
+        try:
+            b = float(bound)
+        except ValueError:
+            raise SpecError(f"--residual-bound must be 'auto' or a number in m/s^2, got {bound!r}") from None
+        if not (math.isfinite(b) and 0 < b <= MAX_RESIDUAL_BOUND):
+            raise SpecError(f"--residual-bound must be in (0, {MAX_RESIDUAL_BOUND:g}] m/s^2, got {bound}")
+        return _replace(self, residual=dataclasses.replace(self.residual, bound_mps2=b), auto=self.auto - {"residual.bound_mps2"})
 
     def replace(self, **tables: Any) -> "ModelSpec":
         """A copy with some tables replaced (e.g. by the resolution of its "auto" keys)."""

@@ -23,7 +23,7 @@ from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.features import FeatureMap
 from phvehicle.models.postprocess import clamp_parameters
 from phvehicle.models.registry import kind
-from phvehicle.models.resolve import complete_drive, resolve_bound, resolve_spec
+from phvehicle.models.resolve import bound_candidates, bound_spec, complete_drive, resolve_bound, resolve_spec
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
 from phvehicle.training import checks, identifiability, robust, stage1, stage2
@@ -232,6 +232,37 @@ def _backbone_rmse(spec: ModelSpec, prep: Prepared, values: dict[str, np.ndarray
     return float(np.sqrt(np.mean((a_fir - prep.acc_bar[ends]) ** 2)))
 
 
+def _select(spec: ModelSpec, prep: Prepared, ends: Ends, series: dict[str, np.ndarray], values_fit: dict[str, np.ndarray],
+            z: FeatureMap, cfg: TrainConfig, progress: Progress | None) -> tuple[History, int, float]:
+    """The epoch selection of section 4: the residual trained on the fit windows, monitored on the monitor
+    windows; returns the history, the selected epoch (0: the backbone alone won) and the epoch-0 loss."""
+    vm_fit = build_vehicle(spec, prep.scales, values_fit, seed=cfg.seed)
+    fit_set = stage2.residual_set(vm_fit, z(series, ends.fit), series, ends.fit)
+    mon_set = stage2.residual_set(vm_fit, z(series, ends.monitor), series, ends.monitor)
+    h_select, _ = stage2.train_residual(vm_fit, fit_set, mon_set, cfg.max_epochs, cfg, "select", progress)
+    epoch0 = stage2.backbone_loss(mon_set, prep.scales["s_a"])
+    return h_select, stage2.select_epoch(h_select, epoch0), epoch0
+
+
+def _choose_bound(spec: ModelSpec, candidates: tuple[float, ...], prep: Prepared, ends: Ends,
+                  series: dict[str, np.ndarray], values_fit: dict[str, np.ndarray], z: FeatureMap, cfg: TrainConfig,
+                  progress: Progress | None) -> tuple[ModelSpec, tuple[History, int, float], str]:
+    """`[residual] bound_mps2 = "auto"`: the epoch selection run once per candidate B, and the B whose selected
+    epoch has the lowest monitor loss kept (ties and a rejected residual: the smaller, the paper's 0.45).
+    The monitor windows decide, as they decide the epoch; validation is never read."""
+    runs = []
+    for b in candidates:
+        trial = bound_spec(spec, b)
+        h, sel, e0 = _select(trial, prep, ends, series, values_fit, z, cfg, progress)
+        loss = e0 if sel == 0 else float((h.monitor.get("fit") or h.train.get("fit"))[sel - 1])
+        runs.append((loss, b, trial, (h, sel, e0)))
+    loss, b, trial, selection = min(runs, key=lambda r: (r[0], r[1]))
+    losses = ", ".join(f"B = {r[1]:.3f}: {r[0]:.5f}" for r in runs)
+    note = (f"residual bound B = {b:.3f} m/s^2 (\"auto\": chosen on the monitor segment among the paper's 0.45 and "
+            f"0.45 x this backbone's fit RMSE / 0.1087; monitor loss at the selected epoch {losses})")
+    return trial, selection, note
+
+
 def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: Progress | None,
               jobs: list[ChildJob] | None) -> FitResult:
     """Steps 2-3: stage 1 on 0-30 km and, refitted, on 0-36 km; epoch selection on 0-30/30-36 km; the
@@ -243,7 +274,15 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     t["stage1"] = time.perf_counter() - t0
     say(f"stage 1 ({cfg.stage1}) on 0-{prep.splits.fit_end_km:.1f} km done in {t['stage1']:.2f} s")
     rmse_fit = s1_select.rmse_fit if s1_select is not None else _backbone_rmse(spec, prep, values_fit, ends.fit, cfg.seed)
-    spec, note = resolve_bound(spec, rmse_fit)
+    z = FeatureMap(spec, prep.scales) if spec.residual.enabled else None
+    selection = None  # (History, selected epoch, monitor loss at epoch 0) when the bound choice already ran it
+    candidates = bound_candidates(spec, rmse_fit)
+    if z is not None and len(candidates) > 1:
+        t0 = time.perf_counter()
+        spec, selection, note = _choose_bound(spec, candidates, prep, ends, series, values_fit, z, cfg, progress)
+        t["bound_choice"] = time.perf_counter() - t0
+    else:
+        spec, note = resolve_bound(spec, rmse_fit)
     if note:
         s.notes.append(note)
         say(note)
@@ -253,7 +292,6 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     values_train, clamp_backbone = clamp_parameters(values_train, s.template.params)
     vm = build_vehicle(spec, prep.scales, values_train, seed=cfg.seed)
     values = vm.parameter_values()
-    z = FeatureMap(spec, prep.scales) if spec.residual.enabled else None
     final_job = None
     if z is not None:
         train_set = stage2.residual_set(vm, z(series, ends.train), series, ends.train)
@@ -268,13 +306,10 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     say(f"stage 1 refitted on 0-{prep.splits.train_end_km:.1f} km in {t['stage1_refit']:.2f} s")
 
     t0 = time.perf_counter()
-    if z is not None:
-        vm_fit = build_vehicle(spec, prep.scales, values_fit, seed=cfg.seed)
-        fit_set = stage2.residual_set(vm_fit, z(series, ends.fit), series, ends.fit)
-        mon_set = stage2.residual_set(vm_fit, z(series, ends.monitor), series, ends.monitor)
-        h_select, _ = stage2.train_residual(vm_fit, fit_set, mon_set, cfg.max_epochs, cfg, "select", progress)
-        epoch0 = stage2.backbone_loss(mon_set, prep.scales["s_a"])
-        selected = stage2.select_epoch(h_select, epoch0)
+    if selection is not None:
+        h_select, selected, epoch0 = selection
+    elif z is not None:
+        h_select, selected, epoch0 = _select(spec, prep, ends, series, values_fit, z, cfg, progress)
     else:
         h_select, selected, epoch0 = History(), 0, None
     t["epoch_selection"] = time.perf_counter() - t0
