@@ -27,6 +27,7 @@ SPECS = {
     "brake_off": {"brake": {"enabled": False}},
     "local_window_grade": {"grade": {"mode": "local_window"}},
     "single_gear": {"drive": {"gears": [1]}},
+    "regen_kernels": {"drive": {"regen": True}},  # a second kernel per gear on min(T, 0)
     "residual_off": {"residual": {"enabled": False}},
     "c0_c1_c2_short_kernels": {"vehicle": {"n_h": 10}, "road": {"terms": ["c0", "c1", "c2"]},
                                "residual": {"hidden": [16, 8, 4], "features": ["drive_history", "velocity"]}},
@@ -54,6 +55,8 @@ def case(request, tmp_path_factory):
     if spec.drive.gears == (1,):
         series["gear"] = np.minimum(series["gear"], 1.0)
     series = with_border_gears(series)
+    series["trq_regen"] = np.minimum(series["trq"], 0.0)  # as Prepared.series derives it
+    assert np.mean(series["trq_regen"] < 0) > 0.1
     ends = np.arange(max(vm.windows.values()) + 2, n)
     w = graph_windows(vm, series, ends)
     ref = run_graph(vm, w, float64=True)

@@ -17,6 +17,7 @@ from phvehicle.datasets.splits import (  # noqa: F401 (re-exported: the split co
 )
 
 GRID_STEP_M = 2.0  # distance grid of the altitude profile
+REGEN_INPUT = "trq_regen"  # min(trq, 0), the input of the drive's regeneration kernels
 MOVING_MPS = 0.5  # samples slower than this do not shape the altitude profile
 WINDOW_SAMPLES = 25
 
@@ -73,6 +74,8 @@ class Prepared:
         for name in ("trq", "brk"):
             if d.has(name):
                 out[name] = d.column(name)
+        if "trq" in out:  # the regeneration kernel's input ([drive] regen), derived, never logged
+            out[REGEN_INPUT] = np.minimum(out["trq"], 0.0)
         if d.has("gear"):
             out["gear"] = d.column("gear")
         if self.grade is not None:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from phvehicle.datasets.preprocessing import REGEN_INPUT
 from phvehicle.models.nnadapter import nn
 from phvehicle.models.spec import ModelSpec
 
@@ -98,9 +99,23 @@ def drive_channel(ctx: GraphInputs) -> Channel:
         return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_init(ctx.init, name, np.zeros((n_h, 1)))))
 
     history = ctx.drive.sw(n_h) / ctx.scale["trq_scale"]
-    stream = nn.LocalModel(input_function=kernel, pass_indexes=True)(history, gear_onehot(ctx))
+    onehot = gear_onehot(ctx)
+    stream = nn.LocalModel(input_function=kernel, pass_indexes=True)(history, onehot)
     params = {n: ParamInfo((n_h, 1), ZERO if g == 0 else SIGNED, "drive") for n, g in zip(names, centers)}
-    return Channel("drive", stream, params, (ctx.spec.drive.input, "gear"), "gear-scheduled FIR of the driveline command")
+    inputs: tuple[str, ...] = (ctx.spec.drive.input, "gear")
+    if ctx.spec.drive.regen:  # + (w_r^(G_k))^T min(T, 0)~_k^[n_h]: regeneration's own gain (eq. 29 extended)
+        rnames = [f"wr_g{g}" for g in centers]
+
+        def rkernel(idx: list[int]) -> Any:
+            name = rnames[idx[0]]
+            return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_init(ctx.init, name, np.zeros((n_h, 1)))))
+
+        regen = ctx.input(REGEN_INPUT).sw(n_h) / ctx.scale["trq_scale"]
+        stream = stream + nn.LocalModel(input_function=rkernel, pass_indexes=True)(regen, onehot)
+        params.update({n: ParamInfo((n_h, 1), ZERO if g == 0 else SIGNED, "drive") for n, g in zip(rnames, centers)})
+        inputs = (*inputs, REGEN_INPUT)
+    return Channel("drive", stream, params, inputs, "gear-scheduled FIR of the driveline command"
+                   + (" (+ regeneration kernel)" if ctx.spec.drive.regen else ""))
 
 
 def road_channel(ctx: GraphInputs) -> Channel:

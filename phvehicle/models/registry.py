@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
+from phvehicle.datasets.preprocessing import REGEN_INPUT
 from phvehicle.models import channels as ch
 from phvehicle.models.spec import BrakeSpec, DriveSpec, GradeSpec, ModelSpec, ResidualSpec, RoadSpec
 
@@ -165,28 +166,40 @@ def _drive_columns(spec: ModelSpec) -> dict[str, str]:
 
 
 def _drive_windows(spec: ModelSpec) -> dict[str, int]:
-    return {spec.drive.input: spec.n_h, "gear": 1}
+    out = {spec.drive.input: spec.n_h, "gear": 1}
+    return {**out, REGEN_INPUT: spec.n_h} if spec.drive.regen else out
 
 
 def _drive_regressors(spec, w, scales):
     t = w[spec.drive.input][:, :, 0] / scales["trq_scale"]
-    gear = w["gear"][:, 0, 0]
-    return [(f"wd_g{g}", t * (np.rint(gear) == g)[:, None]) for g in spec.drive.gears], None
+    gear = np.rint(w["gear"][:, 0, 0])
+    out = [(f"wd_g{g}", t * (gear == g)[:, None]) for g in spec.drive.gears]
+    if spec.drive.regen:
+        r = w[REGEN_INPUT][:, :, 0] / scales["trq_scale"]
+        out += [(f"wr_g{g}", r * (gear == g)[:, None]) for g in spec.drive.gears]
+    return out, None
 
 
 def _drive_fold(fc: FoldContext) -> Fold:
     n_h, centers = fc.spec.n_h, ch.gear_centers(fc.spec)
     cols = np.zeros((fc.n_u, len(centers)))
     r = fc.rows(fc.spec.drive.input, n_h, n_h)
+    rr = fc.rows(REGEN_INPUT, n_h, n_h) if fc.spec.drive.regen else None
     for j, g in enumerate(centers):
         cols[r, j] = fc.params[f"wd_g{g}"].reshape(n_h) / fc.scales["trq_scale"]
+        if rr is not None:
+            cols[rr, j] = fc.params[f"wr_g{g}"].reshape(n_h) / fc.scales["trq_scale"]
     return Fold(cols)
 
 
 def _drive_quantities(spec, col, scales):
-    """The static gain (kernel sum) of each gear."""
-    return [(f"drive_gain_g{g}", col(f"wd_g{g}").sum(axis=1), "m/s^2 per unit normalised command", None)
-            for g in spec.drive.gears]
+    """The static gain (kernel sum) of each gear; with [drive] regen also the gain on a negative command."""
+    out = [(f"drive_gain_g{g}", col(f"wd_g{g}").sum(axis=1), "m/s^2 per unit normalised command", None)
+           for g in spec.drive.gears]
+    if spec.drive.regen:
+        out += [(f"regen_gain_g{g}", col(f"wd_g{g}").sum(axis=1) + col(f"wr_g{g}").sum(axis=1),
+                 "m/s^2 per unit normalised command", None) for g in spec.drive.gears]
+    return out
 
 
 # --------------------------------------------------------------------------------------------------

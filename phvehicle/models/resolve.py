@@ -5,6 +5,8 @@ A key left at "auto" (the default of `[drive|road|brake|grade] enabled`, `[drive
 
 - no gear column: one drive kernel (`gears = [1]`, single speed), the gear taken as 1 throughout;
   a gear column: one kernel per gear the drive uses;
+- `[drive] regen`: a regeneration kernel on min(T, 0) for a single-speed drive whose command is negative
+  on at least 5 % of the moving samples (`regen_auto`);
 - no brake column: no brake channel (a warning: braking then has no dissipative channel);
 - no altitude: a flat road (a warning: the mean grade of the drive goes into the road load);
 - the residual reads only the features whose columns are present (`gear_onehot` only with gears).
@@ -15,6 +17,7 @@ The run stores the resolved spec, so `evaluate`, `predict` and `export` rebuild 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -57,6 +60,11 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
         else:
             drive_t = replace(drive_t, gears=SINGLE_SPEED)
             notes.append("no gear column: single-speed drive, one drive kernel (wd_g1), the gear taken as 1 throughout")
+    if "drive.regen" in auto:
+        on, why = regen_auto(drive, drive_t)
+        drive_t = replace(drive_t, regen=on)
+        if why:
+            notes.append(why)
     if "road.enabled" in auto:
         road_t = replace(road_t, enabled=True)
     if "brake.enabled" in auto:
@@ -86,6 +94,26 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
     left = frozenset({"residual.bound_mps2"}) & auto  # needs the stage-1 error: `resolve_bound`
     out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=left)
     return Resolution(out, notes, warnings)
+
+
+REGEN_MIN_SHARE = 0.05  # moving samples with a negative command that make regeneration a regime of its own
+REGEN_DEADBAND = 0.05  # of the 99th percentile of |command|: smaller negative values are filter ringing, not braking
+REGEN_MOVING_MPS = 1.0
+
+
+def regen_auto(drive: Drive, drive_t: Any) -> tuple[bool, str | None]:
+    """`[drive] regen = "auto"`: a regeneration kernel for a single-speed drive whose command is negative
+    (below -5 % of its 99th-percentile magnitude) on at least 5 % of the moving samples."""
+    if not (drive_t.enabled and drive_t.gears == SINGLE_SPEED and drive.has(drive_t.input)):
+        return False, None
+    t = drive.column(drive_t.input)[drive.column("vel") > REGEN_MOVING_MPS]
+    if t.size == 0:
+        return False, None
+    share = float(np.mean(t < -REGEN_DEADBAND * np.percentile(np.abs(t), 99)))
+    if share < REGEN_MIN_SHARE:
+        return False, None
+    return True, (f"the command is negative on {share:.0%} of the moving samples (regeneration): a second drive kernel "
+                  "on min(T, 0) (wr_g1), so braking by the motor has its own gain (docs/model.md, [drive] regen)")
 
 
 def complete_drive(spec: ModelSpec, drive: Drive) -> Drive:

@@ -45,7 +45,7 @@ MAX_GATE_SPEED = 5.0  # m/s: the brake's motion gate is a standstill detector, n
 AUTO = "auto"
 # Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
 # Until then they hold the placeholder below, the paper's full model (what `model show` displays).
-AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "road.enabled", "brake.enabled", "grade.enabled",
+AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "drive.regen", "road.enabled", "brake.enabled", "grade.enabled",
                        "grade.mode", "residual.features"})
 # keys that accept "auto" when written, but whose default is a value (the paper's)
 OPT_IN_AUTO = frozenset({"residual.bound_mps2"})
@@ -74,6 +74,10 @@ class DriveSpec:
     enabled: bool = True
     input: str = "trq"
     gears: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    # eq. (29) extended: a second kernel per gear on the negative part of the command, min(T, 0) (regeneration,
+    # backward power flow through the driveline); "auto" (the default) turns it on for a single-speed drive
+    # whose command is negative on at least 5 % of the moving samples (resolve.py)
+    regen: bool = False
 
 
 @dataclass(frozen=True)

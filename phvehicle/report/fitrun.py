@@ -42,11 +42,13 @@ def parameters_block(result: FitResult) -> dict[str, Any]:
     out["road_load_A_identified"] = None if ident is None else ident["identified"]
     out["road_load_A_confound"] = ident
     out["drive_kernels"] = {str(g): np.ravel(v[f"wd_g{g}"]).tolist() for g in spec.drive.gears if f"wd_g{g}" in v}
+    if spec.drive.regen:
+        out["regen_kernels"] = {str(g): np.ravel(v[f"wr_g{g}"]).tolist() for g in spec.drive.gears if f"wr_g{g}" in v}
     out["brake_kernel"] = np.ravel(v["wb"]).tolist() if "wb" in v else None
     if "wg" in v:
         out["grade_window_weights"] = np.ravel(v["wg"]).tolist()
         out["grade_window_bias"] = float(np.ravel(v["bg"])[0])
-    shown = {"c0", "c1", "c2", "wb", "wg", "bg"} | {f"wd_g{g}" for g in spec.drive.gears}
+    shown = {"c0", "c1", "c2", "wb", "wg", "bg"} | {f"w{x}_g{g}" for g in spec.drive.gears for x in "dr"}
     for name, info in result.model.params.items():  # the backbone parameters of any further channel kind
         if name not in shown and name in v and info.constraint != "zero" and kind(info.channel).backbone:
             x = np.ravel(v[name])
