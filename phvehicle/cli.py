@@ -154,9 +154,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         print(f"  accelerometer frame: {AccFrame(**info['acc_frame']).describe()}")
     print(f"  bias b* = {info['bias_b_star']:.5f} m/s^2; integrated speed RMSE raw {info['vel_rmse_raw']:.3f} m/s "
           f"(drift {info['vel_drift_raw']:.3f}), corrected {info['vel_rmse_corrected']:.3f} m/s "
-          f"(drift {info['vel_drift_corrected']:.3f}), integrated within each segment")
+          f"(drift {info['vel_drift_corrected']:.3f}), integrated within each segment over the whole record")
+    if info.get("vel_rmse_corrected_estimation") is not None:
+        print(f"  on the samples b* was estimated on (eq. 35): raw {info['vel_rmse_raw_estimation']:.3f} m/s, corrected "
+              f"{info['vel_rmse_corrected_estimation']:.3f} m/s; beyond them a constant b* extrapolates")
     for trip in info["bias_per_trip"] if len(info["bias_per_trip"]) > 1 else []:
-        print(f"  b* {trip['trip']}: {trip['b_star']:+.5f} m/s^2 ({trip['basis']}, {trip['samples']} samples)")
+        print(f"  b* {trip['trip']}: {trip['b_star']:+.5f} m/s^2 ({trip['basis']}, {trip['samples']} samples; "
+              f"speed RMSE raw {trip['vel_rmse_raw']:.3f}, corrected {trip['vel_rmse_corrected']:.3f} m/s)")
     print(f"  1.25 s window inconsistency {info['window_inconsistency_mps2']:.4f} m/s^2")
     if "grade_rmse_vs_truth" in info:
         print(f"  grade RMSE vs truth {info['grade_rmse_vs_truth']:.5f}; true bias {info.get('bias_true')}")

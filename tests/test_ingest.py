@@ -314,6 +314,11 @@ def test_bias_per_trip_never_integrates_across_files(sim30) -> None:
     assert [t.basis for t in prep.trip_bias] == ["training", "training", "whole trip"]
     one = estimate_bias(drive.column("acc"), drive.column("vel"), drive.dt, prep.splits.train)
     assert np.max(np.abs(np.asarray(got[:2]) - one)) > 0.02  # a single b* cannot serve both training trips
+    # eq. (35)'s own objective on each trip's estimation samples: the correction never makes it worse
+    for trip in prep.trip_bias:
+        assert trip.vel_rmse_corrected <= trip.vel_rmse_raw and trip.vel_rmse_corrected < 0.5 * trip.vel_rmse_raw
+    b = prep.bias
+    assert b.vel_rmse_corrected_estimation < 0.5 * b.vel_rmse_raw_estimation
 
 
 @pytest.mark.parametrize("rule, train_km", [("paper", None), ("fraction:0.5", 0.5), ("files:1", None)])
@@ -398,6 +403,8 @@ def test_inspect_reports_conversions_trips_bias_and_frame(tmp_path: Path, capsys
     rc, out, err = cli(["inspect", folder, "--columns", "vel=Speed", "--split", "files:1"], capsys)
     assert rc == 0, err
     assert "unit: vel <- 'Speed [km/h]' [km/h, header]: x 0.277778 -> m/s" in out
-    assert re.search(r"b\* t0.csv: [+-]\d\.\d{5} m/s\^2 \(training, \d+ samples\)", out)
-    assert re.search(r"b\* t1.csv: [+-]\d\.\d{5} m/s\^2 \(whole trip, 3000 samples\)", out)
+    speed = r"; speed RMSE raw \d+\.\d{3}, corrected \d+\.\d{3} m/s\)"
+    assert re.search(r"b\* t0.csv: [+-]\d\.\d{5} m/s\^2 \(training, \d+ samples" + speed, out)
+    assert re.search(r"b\* t1.csv: [+-]\d\.\d{5} m/s\^2 \(whole trip, 3000 samples" + speed, out)
+    assert "on the samples b* was estimated on (eq. 35): raw " in out
     assert "split files:1" in out and "accelerometer frame: " in out

@@ -5,7 +5,7 @@ consistency (section 3.1) and training-only normalisation.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -30,6 +30,9 @@ class TripBias:
     b_star: float
     basis: str  # "training" | "whole trip"
     samples: int
+    # the objective of eq. (35) on the samples b* was estimated on, as an RMS [m/s]: b = 0 (raw) and b = b*
+    vel_rmse_raw: float | None = None
+    vel_rmse_corrected: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -45,6 +48,10 @@ class BiasReport:
     vel_drift_raw: float
     vel_rmse_corrected: float
     vel_drift_corrected: float
+    # on the samples each trip's b* was estimated on (eq. 35's own objective, so corrected <= raw): over
+    # the whole record a constant b* extrapolates to the held-out part of a trip, where a drifting bias diverges
+    vel_rmse_raw_estimation: float | None = None
+    vel_rmse_corrected_estimation: float | None = None
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -95,6 +102,29 @@ def integrate(a: np.ndarray, v0: float, dt: float) -> np.ndarray:
     return v0 + np.concatenate(([0.0], np.cumsum(a[:-1]) * dt))
 
 
+def _bias_pieces(a: np.ndarray, v: np.ndarray, dt: float, train: np.ndarray,
+                 segment: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(r_k, t_k) on the training samples of every segment, integrated from its first training sample (eq. 35)."""
+    out = []
+    for seg in np.unique(segment[train]):
+        idx = np.flatnonzero(train & (segment == seg))
+        start, stop = idx[0], idx[-1] + 1
+        r = integrate(a[start:stop], v[start], dt) - v[start:stop]
+        t = np.arange(stop - start) * dt
+        keep = train[start:stop]
+        out.append((r[keep], t[keep]))
+    return out
+
+
+def bias_objective_rms(a: np.ndarray, v: np.ndarray, dt: float, train: np.ndarray, segment: np.ndarray,
+                       b: float) -> float:
+    """sqrt of the mean of eq. (35)'s squared residual r_k - b t_k over the training samples."""
+    pieces = _bias_pieces(a, v, dt, np.asarray(train, dtype=bool), np.asarray(segment))
+    sq = [np.sum((r - b * t) ** 2) for r, t in pieces]
+    n = sum(r.size for r, _ in pieces)
+    return float(np.sqrt(sum(sq) / n)) if n else float("nan")
+
+
 def estimate_bias(a: np.ndarray, v: np.ndarray, dt: float, train: np.ndarray,
                   segment: np.ndarray | None = None) -> float:
     """Eq. (35): b* = argmin_b sum_{k in I_tr} [v_0 + sum_{j<k} dt (a_j - b) - v_k]^2 (closed form), with the
@@ -108,14 +138,9 @@ def estimate_bias(a: np.ndarray, v: np.ndarray, dt: float, train: np.ndarray,
         raise DataError("the official training segment has fewer than 2 samples; the drive is too short")
     segment = np.zeros(a.size, dtype=np.int64) if segment is None else np.asarray(segment)
     num = den = 0.0
-    for seg in np.unique(segment[train]):
-        idx = np.flatnonzero(train & (segment == seg))
-        start, stop = idx[0], idx[-1] + 1
-        r = integrate(a[start:stop], v[start], dt) - v[start:stop]
-        t = np.arange(stop - start) * dt
-        keep = train[start:stop]
-        num += float(np.sum(r[keep] * t[keep]))
-        den += float(np.sum(t[keep] ** 2))
+    for r, t in _bias_pieces(a, v, dt, train, segment):
+        num += float(np.sum(r * t))
+        den += float(np.sum(t ** 2))
     if not den > 0:
         raise DataError("the official training segment has fewer than 2 samples in one piece; the drive is too short")
     return num / den
@@ -133,7 +158,8 @@ def trip_biases(a: np.ndarray, drive: Drive, train: np.ndarray) -> tuple[list[Tr
         if int(mask.sum()) < 2 or not _one_piece_longer_than_one(mask, segment):
             mask, basis = inside, "whole trip"
         b = estimate_bias(a, v, dt, mask, segment)
-        out.append(TripBias(trip.name, b, basis, int(mask.sum())))
+        out.append(TripBias(trip.name, b, basis, int(mask.sum()), bias_objective_rms(a, v, dt, mask, segment, 0.0),
+                            bias_objective_rms(a, v, dt, mask, segment, b)))
         per_sample[trip.start:trip.stop] = b
     return out, per_sample
 
@@ -278,9 +304,15 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
     else:
         per_sample, b_global = np.full(a.size, float(b_star)), float(b_star)
     acc_bar = a_kin - per_sample
+    bias = bias_report(a_kin, v, dt, per_sample, b_global, seg)
+    if trips:
+        n = np.array([t.samples for t in trips], dtype=np.float64)
+        pooled = lambda x: float(np.sqrt(np.sum(n * np.square(x)) / n.sum()))  # noqa: E731
+        bias = replace(bias, vel_rmse_raw_estimation=pooled([t.vel_rmse_raw for t in trips]),
+                       vel_rmse_corrected_estimation=pooled([t.vel_rmse_corrected for t in trips]))
     prepared = Prepared(
         drive=drive, s=s, grade=grade, altitude=altitude, acc_bar=acc_bar, splits=splits,
-        bias=bias_report(a_kin, v, dt, per_sample, b_global, seg),
+        bias=bias,
         window_inconsistency=window_inconsistency(acc_bar, v, seg, dt), warnings=warnings,
         trip_bias=trips, acc_frame=frame,
     )

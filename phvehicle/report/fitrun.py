@@ -179,6 +179,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         "data": data,
         "bias": {k: v for k, v in summary(prep).items()
                  if k in ("bias_b_star", "vel_rmse_raw", "vel_drift_raw", "vel_rmse_corrected", "vel_drift_corrected",
+                          "vel_rmse_raw_estimation", "vel_rmse_corrected_estimation",
                           "window_inconsistency_mps2", "bias_true")},
         "selected_epoch": result.selected_epoch,
         "epochs_run_selection": result.history_select.epochs_run,
