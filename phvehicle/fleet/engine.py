@@ -55,6 +55,7 @@ def fleet_client(workers: int, scheduler: str | None, children: bool) -> Iterato
             client.close()
         return
     settings = {"distributed.worker.daemon": not children,
+                "distributed.worker.profile.enabled": False,  # see task._stop_worker_profiler
                 "distributed.scheduler.worker-saturation": 1.0}  # a worker holds only the task it runs
     with dask.config.set(settings), warnings.catch_warnings():
         # the scheduler's HTTP routes move to a free port when 8787 is taken; nothing to tell the user

@@ -111,6 +111,7 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     if done is not None:  # a retry after the worker died between publishing and returning: idempotent
         return done
     torch.set_num_threads(job.threads)
+    _stop_worker_profiler()
     spec_path = v.model or (Path(job.model) if job.model else DEFAULT_SPEC)
     spec = load_spec(spec_path)
     mass = v.mass_kg if v.mass_kg is not None else job.mass_kg
@@ -135,6 +136,31 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     out["row"]["task_seconds"] = time.perf_counter() - t0
     out["row"]["task_cpu_seconds"] = time.process_time() - c0  # the worker process's CPU: load-independent
     return out
+
+
+def _stop_worker_profiler() -> None:
+    """Stop the Dask worker's statistical profiler for the rest of this worker's life (a no-op outside one).
+
+    Every 10 ms the worker's event loop takes references to the task thread's frames
+    (`sys._current_frames()`) and drops them later. A frame that returned in between is then freed in
+    the event loop's thread, with its locals: TorchScript objects of a compilation still running in the
+    task thread. The TorchScript compiler is not thread-safe, and that free segfaulted `dask worker`
+    processes in `torch.jit.script` (measured: 1 worker in 4 tasks with the GC paused, every task
+    without). The LocalCluster's workers start with the profiler off (`engine.fleet_client`); this
+    covers the workers of an external cluster.
+    """
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return
+    callback = worker.periodic_callbacks.get("profile")
+    if callback is not None:
+        worker.loop.add_callback(callback.stop)
+        deadline = time.monotonic() + 5.0
+        while callback.is_running() and time.monotonic() < deadline:
+            time.sleep(0.01)
 
 
 def _one_line(exc: BaseException) -> str:

@@ -451,7 +451,8 @@ def _script(module: torch.nn.Module) -> torch.jit.ScriptModule:
     A Dask worker runs the fit in a task thread while its event loop runs in the main thread. A
     collection triggered there could free an earlier ScriptModule while this thread is inside the
     (re-entrant, not thread-safe) TorchScript compiler: a segfault in libtorch_cpu, measured on
-    `dask worker` processes. Collecting first and pausing the collector closes that window.
+    `dask worker` processes. Collecting first and pausing the collector closes that window; the other
+    way such a free happened, Dask's profiler, is stopped by the fleet task (`fleet.task`).
     """
     was_enabled = gc.isenabled()
     gc.collect()
