@@ -221,6 +221,8 @@ def test_external_cluster_by_address(fleet_dir, folder_run, tmp_path):
         with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
             c.wait_for_workers(1, timeout=120)
         s = run_fleet(manifest, tmp_path / "ext", scheduler=f"tcp://127.0.0.1:{port}", config=CFG, quiet=True)
+        with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:  # the task stopped the worker's profiler
+            profiling = c.run(lambda dask_worker: dask_worker.periodic_callbacks["profile"].is_running())
     finally:
         for p in reversed(procs):
             p.send_signal(signal.SIGINT)
@@ -231,6 +233,7 @@ def test_external_cluster_by_address(fleet_dir, folder_run, tmp_path):
                 p.kill()
     row = s.rows[0]
     assert row["status"] == "ok" and row["in_fit_children"] is False, row.get("error")  # dask worker processes are daemonic
+    assert profiling and not any(profiling.values())
     assert int(row["worker"].rsplit(":", 1)[1]) != os.getpid()
     a, b = _comparable(tmp_path / "ext" / "vehicles" / "car_a"), _comparable(folder_out / "vehicles" / "car_a")
     a["data"].pop("file"), b["data"].pop("file")
