@@ -283,3 +283,33 @@ def test_bad_split_is_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "fraction:2" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_trip_rows_follow_the_rows_the_preprocessing_drops(fleet_dir, tmp_path):
+    """A lagged accelerometer: the alignment drops rows at each trip's end, and the per-trip rows
+    (distance, b*, payload) use the fitted drive's trip spans, not the files' (in-process task)."""
+    from phvehicle.fleet.inputs import read_inputs
+    from phvehicle.fleet.task import VehicleJob, fingerprint, job_options, run_vehicle
+
+    root, _ = fleet_dir
+    lag = 12  # samples at 20 Hz: 0.6 s, as a CAN accelerometer behind the wheel speed
+    folder = tmp_path / "lagged" / "car_a"
+    folder.mkdir(parents=True)
+    raw_rows = 0
+    for k in (1, 2):
+        f = pd.read_csv(root / "folder" / "car_a" / f"trip{k:02d}.csv")
+        f["acc"] = f["acc"].shift(lag).bfill()
+        f.to_csv(folder / f"trip{k:02d}.csv", index=False)
+        raw_rows += len(f)
+    (vehicle,) = read_inputs(tmp_path / "lagged")
+    options = {"columns": None, "model": None, "mass_kg": None, "config": CFG, "blackbox": False,
+               "drop_invalid": False, "resample": False}
+    job = VehicleJob(vehicle=vehicle, out=str(tmp_path / "out"), force=False, threads=1, children=False,
+                     fingerprint=fingerprint(job_options(options), vehicle), **options)
+    got = run_vehicle(job)
+    assert got["row"]["status"] == "ok", got["row"].get("error")
+    metrics = json.loads((tmp_path / "out" / "vehicles" / "car_a" / "metrics.json").read_text())
+    assert metrics["acc_alignment"]["samples"] == lag and metrics["acc_alignment"]["applied"]
+    dropped = raw_rows - sum(t["samples"] for t in got["trips"])
+    assert dropped >= 2 * lag and dropped % lag == 0  # each segment of each trip loses the lag's rows at its end
+    assert all(t["km"] > 2.0 and t["payload_kg"] is not None for t in got["trips"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,11 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
     ranges = ev.input_ranges(prep, prep.splits.train, vm.input_names)  # as metrics.json's extrapolation guard
     flags = ev.outside_range(prep, ends, ranges, vm.windows)
     outside = np.any(np.array(list(flags.values())), axis=0) if flags else None
+    # the rows each trip holds in the fitted drive: the preprocessing may drop rows (the acc lag shift)
+    spans = [(t.start, t.stop) for t in drive.trip_list()]
+    if len(spans) != len(trips):
+        raise ValueError(f"{vehicle}: the fitted drive has {len(spans)} trips, the vehicle {len(trips)}")
+    trips = [replace(t, start=a, stop=b) for t, (a, b) in zip(trips, spans)]
     gains: list[TripGain] = []
     rows = []
     # eq. (35) per trip as the fit used it (metrics.json bias.per_trip), in the trips' order
