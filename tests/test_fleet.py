@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -313,3 +314,7 @@ def test_trip_rows_follow_the_rows_the_preprocessing_drops(fleet_dir, tmp_path):
     dropped = raw_rows - sum(t["samples"] for t in got["trips"])
     assert dropped >= 2 * lag and dropped % lag == 0  # each segment of each trip loses the lag's rows at its end
     assert all(t["km"] > 2.0 and t["payload_kg"] is not None for t in got["trips"])
+    before = (tmp_path / "out" / "vehicles" / "car_a" / "metrics.json").stat().st_mtime_ns
+    again = run_vehicle(replace(job, force=True))  # --force refits a complete vehicle of the same inputs
+    assert "task_seconds" in again["row"]
+    assert (tmp_path / "out" / "vehicles" / "car_a" / "metrics.json").stat().st_mtime_ns != before

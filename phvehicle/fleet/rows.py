@@ -20,9 +20,10 @@ def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any])
         "A_N": p.get("road_load_A_N"), "C_N_per_mps2": p.get("road_load_C_N_per_mps2"),
         "B_N_per_mps": p.get("road_load_B_N_per_mps"),
     }
-    for gear, kernel in p.get("drive_kernels", {}).items():
-        # static gain of the gear's FIR in (m/s^2) per command unit: taps sum / trq_scale
-        row[f"drive_gain_g{gear}"] = float(np.sum(kernel)) / scales["trq_scale"]
+    for kind in ("drive", "regen"):  # the regeneration kernels of docs/model.md where the run has them
+        for gear, kernel in (p.get(f"{kind}_kernels") or {}).items():
+            # static gain of the gear's FIR in (m/s^2) per command unit: taps sum / trq_scale
+            row[f"{kind}_gain_g{gear}"] = float(np.sum(kernel)) / scales["trq_scale"]
     row.update({"rmse_proposed": r.get("proposed"), "rmse_structured_fir": r.get("structured_fir"),
                 "rmse_blackbox": r.get("blackbox")})
     row["b_star"] = metrics["bias"]["b_star"]
@@ -48,9 +49,14 @@ def _uncertainties(metrics: dict[str, Any]) -> dict[str, Any]:
     block = metrics.get("uncertainty") or {}
     out: dict[str, Any] = {}
     for name, iv in (block.get("intervals") or {}).items():
+        if name.startswith("b_star["):  # per trip: in trips.csv
+            continue
         out.update({f"{name}_se": iv.get("se"), f"{name}_lo": iv.get("lo"), f"{name}_hi": iv.get("hi")})
-    if "intervals" in block:
-        out["not_identified"] = " ".join(sorted(block.get("not_identified") or {}))
+    flagged = set(block.get("not_identified") or {})
+    if metrics["parameters"].get("road_load_A_identified") is False:  # the command-offset confound
+        flagged.add("road_load_A_N")
+    if "intervals" in block or flagged:
+        out["not_identified"] = " ".join(sorted(flagged))
     return out
 
 

@@ -107,7 +107,7 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     from phvehicle.report.run import clean
 
     v = job.vehicle
-    done = completed(job.out, v.name, job.fingerprint)
+    done = None if job.force else completed(job.out, v.name, job.fingerprint)
     if done is not None:  # a retry after the worker died between publishing and returning: idempotent
         return done
     torch.set_num_threads(job.threads)
