@@ -77,3 +77,17 @@ def test_event_margin_widens_runs_only_and_never_across_gaps():
     assert m[7:19].all() and not m[6] and not m[19]
     assert m[30] and not m[29] and not m[31]
     assert m[33:40].all() and not m[40]  # ends 100.. are not neighbours of 39
+
+
+def test_many_downweighted_windows_are_explained_by_their_sign():
+    from types import SimpleNamespace
+
+    from phvehicle.training.checks import robust_warnings
+
+    def s1(down, mean):
+        return SimpleNamespace(robust={"windows": 1000, "downweighted": down, "mean_residual_downweighted_mps2": mean})
+
+    assert robust_warnings(s1(100, -0.5)) == [] and robust_warnings(None) == []
+    up = robust_warnings(s1(330, 0.28))[0]
+    assert "33%" in up and "above the model" in up and "+0.280" in up
+    assert "below the model" in robust_warnings(s1(400, -0.3))[0]

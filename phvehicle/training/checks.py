@@ -78,4 +78,26 @@ def fit_result_warnings(result: Any) -> list[str]:
                    f"{result.config.lambda_fir:g} bounds it to {s1.cond_ridge:.3g} and pulls the poorly excited "
                    "directions to 0, so those parameters come from the ridge, not from the data "
                    "(metrics.json stage1.condition_number, condition_number_with_ridge)")
+    out.extend(robust_warnings(s1))
     return out
+
+
+# A robust stage 1 that rejects more than this share of the windows is not removing outliers any more
+ROBUST_MANY = 0.2
+
+
+def robust_warnings(s1: Any) -> list[str]:
+    """The robust stage 1 rejected a large share of the windows: which way their residuals point says why."""
+    rob = getattr(s1, "robust", None) if s1 is not None else None
+    if not rob or not rob["windows"] or rob["downweighted"] < ROBUST_MANY * rob["windows"]:
+        return []
+    share, mean = rob["downweighted"] / rob["windows"], rob["mean_residual_downweighted_mps2"]
+    if mean is not None and mean > 0:
+        why = ("their measured acceleration lies above the model on average: the channels miss a driving force or "
+               "a nonlinearity of the command (a throttle map, gears), which a robust fit cannot fix; compare "
+               "--stage1 lsq and read the residual")
+    else:
+        why = ("their measured acceleration lies below the model on average: braking or drag that no channel "
+               "carries (an unlogged brake, cornering), kept out of the road load")
+    return [f"robust stage 1 downweighted {share:.0%} of the training windows ({rob['downweighted']} of "
+            f"{rob['windows']}, mean residual {mean:+.3f} m/s^2): {why}"]
