@@ -20,10 +20,12 @@ def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any])
         "A_N": p.get("road_load_A_N"), "C_N_per_mps2": p.get("road_load_C_N_per_mps2"),
         "B_N_per_mps": p.get("road_load_B_N_per_mps"),
     }
-    for kind in ("drive", "regen"):  # the regeneration kernels of docs/model.md where the run has them
-        for gear, kernel in (p.get(f"{kind}_kernels") or {}).items():
-            # static gain of the gear's FIR in (m/s^2) per command unit: taps sum / trq_scale
-            row[f"{kind}_gain_g{gear}"] = float(np.sum(kernel)) / scales["trq_scale"]
+    drive = p.get("drive_kernels", {})
+    for gear, kernel in drive.items():
+        # static gain of the gear's FIR in (m/s^2) per command unit: taps sum / trq_scale
+        row[f"drive_gain_g{gear}"] = float(np.sum(kernel)) / scales["trq_scale"]
+    for gear, kernel in (p.get("regen_kernels") or {}).items():  # on a negative command: sum w_d + sum w_r
+        row[f"regen_gain_g{gear}"] = float(np.sum(drive[gear]) + np.sum(kernel)) / scales["trq_scale"]
     row.update({"rmse_proposed": r.get("proposed"), "rmse_structured_fir": r.get("structured_fir"),
                 "rmse_blackbox": r.get("blackbox")})
     row["b_star"] = metrics["bias"]["b_star"]
