@@ -254,8 +254,7 @@ def _choose_bound(spec: ModelSpec, candidates: tuple[float, ...], prep: Prepared
     for b in candidates:
         trial = bound_spec(spec, b)
         h, sel, e0 = _select(trial, prep, ends, series, values_fit, z, cfg, progress)
-        loss = e0 if sel == 0 else float((h.monitor.get("fit") or h.train.get("fit"))[sel - 1])
-        runs.append((loss, b, trial, (h, sel, e0)))
+        runs.append((stage2.selected_loss(h, sel, e0), b, trial, (h, sel, e0)))
     loss, b, trial, selection = min(runs, key=lambda r: (r[0], r[1]))
     losses = ", ".join(f"B = {r[1]:.3f}: {r[0]:.5f}" for r in runs)
     note = (f"residual bound B = {b:.3f} m/s^2 (\"auto\": chosen on the monitor segment among the paper's 0.45 and "

@@ -113,10 +113,20 @@ def backbone_loss(data: ResidualSet, s_a: float) -> float:
     return float(np.mean(e * e, dtype=np.float64))
 
 
+def monitor_losses(history: History) -> list[float]:
+    """The monitor loss of the acceleration term per epoch (the training loss when nothing was monitored)."""
+    return history.monitor.get("fit") or history.train.get("fit")
+
+
+def selected_loss(history: History, selected: int, epoch0: float) -> float:
+    """The monitor loss at `selected` (`select_epoch`'s result; 0 = the backbone alone, `epoch0`)."""
+    return epoch0 if selected == 0 else float(monitor_losses(history)[selected - 1])
+
+
 def select_epoch(history: History, epoch0: float | None = None) -> int:
     """The epoch with the lowest monitor loss of the acceleration term (section 4), 1-based; with the
     backbone's own loss `epoch0` as a candidate, 0 when no epoch beats it: the residual is rejected."""
-    val = history.monitor.get("fit") or history.train.get("fit")
+    val = monitor_losses(history)
     best = int(np.argmin(val))
     if epoch0 is not None and epoch0 <= val[best]:
         return 0
