@@ -22,6 +22,9 @@ torch.set_num_threads(1)
 SCALES = dict(v_scale=16.0, trq_scale=64.0, brk_scale=4.0, grade_scale=0.03125, alt_scale=1.0, s_a=0.5)
 REPO = Path(__file__).resolve().parents[1]
 SHARED_SAMPLE = REPO.parent / "shared" / "data" / "lancia_delta_sample.csv"
+# the shared real logs next to the project (../shared), also seen from a git worktree further down
+REAL = next((p / "shared" / "data" / "real" for p in REPO.parents if (p / "shared" / "data" / "real").is_dir()),
+            Path("/nonexistent"))
 
 
 def random_series(n: int, seed: int = 0, alt_window: bool = False) -> dict[str, np.ndarray]:

@@ -16,9 +16,7 @@ from phvehicle.datasets.io import load_drive, parse_column_map
 from phvehicle.datasets.schema import DataError
 from phvehicle.datasets.units import FOOT, G0, KMH, MPH
 
-# the shared real logs next to the project (../shared), also seen from a git worktree further down
-REAL = next((p / "shared" / "data" / "real" for p in Path(__file__).resolve().parents
-             if (p / "shared" / "data" / "real").is_dir()), Path("/nonexistent"))
+from conftest import REAL  # noqa: E402
 
 
 def drive_frame(n: int = 400, rate: float = 20.0, seed: int = 0) -> pd.DataFrame:

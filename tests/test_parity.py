@@ -28,6 +28,11 @@ SPECS = {
     "local_window_grade": {"grade": {"mode": "local_window"}},
     "single_gear": {"drive": {"gears": [1]}},
     "regen_kernels": {"drive": {"regen": True}},  # a second kernel per gear on min(T, 0)
+    # ramp kernels per gear on max(T - kappa_j, 0), knots not float32-exact (the graph holds them in float32)
+    "pedal_map_kernels": {"drive": {"pedal_map": True, "pedal_knots": [-10.3, 25.7, 61.1]}},
+    # one knot on a single gear with the traction hyperbola T v_k / max(v, v_k) (knee inside the speeds), brake ungated
+    "pedal_hyperbola": {"drive": {"gears": [1], "pedal_map": True, "pedal_knots": [20.0], "pedal_power": True,
+                                  "pedal_knee_mps": 12.3}, "brake": {"motion_gate": False}},
     "residual_off": {"residual": {"enabled": False}},
     "c0_c1_c2_short_kernels": {"vehicle": {"n_h": 10}, "road": {"terms": ["c0", "c1", "c2"]},
                                "residual": {"hidden": [16, 8, 4], "features": ["drive_history", "velocity"]}},
@@ -57,6 +62,7 @@ def case(request, tmp_path_factory):
     series = with_border_gears(series)
     series["trq_regen"] = np.minimum(series["trq"], 0.0)  # as Prepared.series derives it
     assert np.mean(series["trq_regen"] < 0) > 0.1
+    assert np.mean(series["trq"] > 61.1) > 0.1  # every ramp is active on a share of the taps
     ends = np.arange(max(vm.windows.values()) + 2, n)
     w = graph_windows(vm, series, ends)
     ref = run_graph(vm, w, float64=True)

@@ -89,33 +89,63 @@ def gear_onehot(ctx: GraphInputs) -> Any:
 
 
 def drive_channel(ctx: GraphInputs) -> Channel:
-    """a_drive = (w_d^(G_k))^T T~_k^[n_h], eq. (29) divided by M. Neutral (G = 0) has a zero kernel."""
+    """a_drive = (w_d^(G_k))^T T~_k^[n_h], eq. (29) divided by M. Neutral (G = 0) has a zero kernel.
+
+    Extensions, each one more signed kernel per gear (docs/model.md `[drive]`): `regen` on min(T, 0)~, and
+    `pedal_map` on the ramps max(T - kappa_j, 0)~ of the knots kappa_j (a linear spline of the static map), and
+    `pedal_power` on T~ v_k / max(v, v_k) with the speed of each tap (the traction hyperbola)."""
     n_h = ctx.spec.n_h
     centers = gear_centers(ctx.spec)
     names = [f"wd_g{g}" for g in centers]
+
+    history = ctx.drive.sw(n_h) / ctx.scale["trq_scale"]
+    onehot = gear_onehot(ctx)
+    stream = nn.LocalModel(input_function=_kernels(ctx, names), pass_indexes=True)(history, onehot)
+    params = {n: ParamInfo((n_h, 1), ZERO if g == 0 else SIGNED, "drive") for n, g in zip(names, centers)}
+    inputs: tuple[str, ...] = (ctx.spec.drive.input, "gear")
+    extra: list[tuple[str, Any]] = []  # (kernel prefix, its input window) of the extensions of eq. (29)
+    if ctx.spec.drive.regen:  # + (w_r^(G_k))^T min(T, 0)~_k^[n_h]: regeneration's own gain
+        extra.append(("wr", ctx.input(REGEN_INPUT).sw(n_h) / ctx.scale["trq_scale"]))
+        inputs = (*inputs, REGEN_INPUT)
+    for j, knot in enumerate(ctx.spec.drive.pedal_knots if ctx.spec.drive.pedal_map else (), start=1):
+        # + (w_pj^(G_k))^T max(T - kappa_j, 0)~_k^[n_h]: the slope change of the static map at knot j
+        extra.append((f"wp{j}", nn.Relu(ctx.drive.sw(n_h) - knot) / ctx.scale["trq_scale"]))
+    if ctx.spec.drive.pedal_map and ctx.spec.drive.pedal_power:
+        # + (w_h^(G_k))^T (T v_k / max(v, v_k))~_k^[n_h], one speed per tap: the traction hyperbola F = P / v
+        knee = ctx.spec.drive.pedal_knee_mps
+        extra.append(("wh", ctx.drive.sw(n_h) * knee / (nn.Relu(ctx.vel.sw(n_h) - knee) + knee) / ctx.scale["trq_scale"]))
+        inputs = (*inputs, "vel")
+    for prefix, window in extra:
+        stream = stream + nn.LocalModel(input_function=_kernels(ctx, [f"{prefix}_g{g}" for g in centers]),
+                                        pass_indexes=True)(window, onehot)
+        params.update({f"{prefix}_g{g}": ParamInfo((n_h, 1), ZERO if g == 0 else SIGNED, "drive") for g in centers})
+    more = [" (+ regeneration kernel)" if ctx.spec.drive.regen else "",
+            f" (+ pedal map, knots {list(ctx.spec.drive.pedal_knots)})" if ctx.spec.drive.pedal_map else "",
+            " (+ traction hyperbola)" if ctx.spec.drive.pedal_map and ctx.spec.drive.pedal_power else ""]
+    return Channel("drive", stream, params, inputs, "gear-scheduled FIR of the driveline command" + "".join(more))
+
+
+def pedal_ramps(command: np.ndarray, knots: tuple[float, ...]) -> list[np.ndarray]:
+    """max(T - kappa_j, 0) for every knot, the numpy twin of the graph's pedal-map windows (regressors, fused)."""
+    x = np.asarray(command, dtype=np.float64)
+    return [np.maximum(x - float(np.float32(k)), 0.0) for k in knots]
+
+
+def pedal_hyperbola(command: np.ndarray, v: np.ndarray, knee_mps: float) -> np.ndarray:
+    """T v_k / max(v, v_k) per tap, the numpy twin of the graph's traction-hyperbola window."""
+    k = float(np.float32(knee_mps))
+    return np.asarray(command, dtype=np.float64) * k / np.maximum(np.asarray(v, dtype=np.float64), k)
+
+
+def _kernels(ctx: GraphInputs, names: list[str]) -> Any:
+    """LocalModel input function: one n_h-tap FIR per gear center, named `names[center]`."""
+    n_h = ctx.spec.n_h
 
     def kernel(idx: list[int]) -> Any:
         name = names[idx[0]]
         return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_init(ctx.init, name, np.zeros((n_h, 1)))))
 
-    history = ctx.drive.sw(n_h) / ctx.scale["trq_scale"]
-    onehot = gear_onehot(ctx)
-    stream = nn.LocalModel(input_function=kernel, pass_indexes=True)(history, onehot)
-    params = {n: ParamInfo((n_h, 1), ZERO if g == 0 else SIGNED, "drive") for n, g in zip(names, centers)}
-    inputs: tuple[str, ...] = (ctx.spec.drive.input, "gear")
-    if ctx.spec.drive.regen:  # + (w_r^(G_k))^T min(T, 0)~_k^[n_h]: regeneration's own gain (eq. 29 extended)
-        rnames = [f"wr_g{g}" for g in centers]
-
-        def rkernel(idx: list[int]) -> Any:
-            name = rnames[idx[0]]
-            return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_init(ctx.init, name, np.zeros((n_h, 1)))))
-
-        regen = ctx.input(REGEN_INPUT).sw(n_h) / ctx.scale["trq_scale"]
-        stream = stream + nn.LocalModel(input_function=rkernel, pass_indexes=True)(regen, onehot)
-        params.update({n: ParamInfo((n_h, 1), ZERO if g == 0 else SIGNED, "drive") for n, g in zip(rnames, centers)})
-        inputs = (*inputs, REGEN_INPUT)
-    return Channel("drive", stream, params, inputs, "gear-scheduled FIR of the driveline command"
-                   + (" (+ regeneration kernel)" if ctx.spec.drive.regen else ""))
+    return kernel
 
 
 def road_channel(ctx: GraphInputs) -> Channel:

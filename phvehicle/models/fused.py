@@ -56,6 +56,9 @@ class FusedPlan:
         # the brake's motion gate (eq. 31 amended), applied to the raw brake window when u is packed, so
         # everything after stays linear in u: {"brake", "speed", "taps", "speed_mps"} or None
         self.brake_gate: dict[str, Any] | None = None
+        # the drive's pedal map (eq. 29 extended): the ramp windows max(T - kappa_j, 0), derived from the command
+        # window when u is packed and placed in u as inputs of their own: {"command", "knots", "taps", "names"}
+        self.pedal_map: dict[str, Any] | None = None
         self.centers = np.zeros(0)
         self.h0 = 0
         self.A = np.zeros((0, 0))
@@ -97,6 +100,17 @@ def fused_plan(vm: VehicleModel) -> FusedPlan:
         plan.inputs.append((name, sizes[name], dims[name]))
         plan.offsets[name] = plan.n_u
         plan.n_u += sizes[name] * dims[name]
+    if spec.drive.enabled and spec.drive.pedal_map:
+        trq = spec.drive.input
+        plan.pedal_map = {"command": trq, "knots": [float(k) for k in spec.drive.pedal_knots], "taps": spec.n_h,
+                          "names": [f"{trq}_pm{j}" for j in range(1, len(spec.drive.pedal_knots) + 1)],
+                          "hyperbola": {"name": f"{trq}_pv", "speed": "vel", "knee_mps": float(spec.drive.pedal_knee_mps)}
+                          if spec.drive.pedal_power else None}
+        for name in plan.pedal_map["names"] + ([f"{trq}_pv"] if spec.drive.pedal_power else []):
+            sizes[name], dims[name] = spec.n_h, 1
+            plan.inputs.append((name, spec.n_h, 1))
+            plan.offsets[name] = plan.n_u
+            plan.n_u += spec.n_h
     plan.centers = np.asarray(gear_centers(spec), dtype=np.float64)
     n_c = plan.centers.size
     sc = {k: _f32(v) for k, v in scales.items()}
@@ -111,7 +125,8 @@ def fused_plan(vm: VehicleModel) -> FusedPlan:
         start = plan.offsets[name] + (sizes[name] - 1) * dims[name]
         return slice(start, start + dims[name])
 
-    fc = FoldContext(spec, P, sc, plan.n_u, n_c, rows, last_row, lambda n: n in sizes)
+    fc = FoldContext(spec, P, sc, plan.n_u, n_c, rows, last_row, lambda n: n in sizes,
+                     lambda t: _derived(plan.pedal_map, t))
     on = {k.name for k in present(spec)}
     h0 = spec.residual.hidden[0] if "residual" in on else 0
     plan.h0 = h0
@@ -332,7 +347,7 @@ class FusedVehicle(torch.nn.Module):
         """How `forward` / `a_hat` read their inputs and name their outputs (stored with `export_fused`)."""
         p = self.plan
         return {"inputs": [{"name": n, "samples": k, "dim": d, "offset": p.offsets[n]} for n, k, d in p.inputs],
-                "n_u": p.n_u, "gear_input": p.gear_input, "brake_gate": p.brake_gate,
+                "n_u": p.n_u, "gear_input": p.gear_input, "brake_gate": p.brake_gate, "pedal_map": p.pedal_map,
                 "outputs": list(p.columns), "present": list(p.outputs),
                 "dtype": str(self.dtype_).replace("torch.", "")}
 
@@ -371,8 +386,12 @@ class FusedVehicle(torch.nn.Module):
     def step(self, windows: Mapping[str, np.ndarray]) -> float:
         """a_hat of one sample in float64 numpy (each window [1, samples, dim] or [samples, dim])."""
         p, q = self.plan, self._np
+        if p.brake_gate is not None or p.pedal_map is not None:
+            windows = {k: np.asarray(v).reshape(1, *np.shape(v)[-2:]) for k, v in windows.items()}
         if p.brake_gate is not None:
-            windows = gate_brake_window(p.brake_gate, {k: np.asarray(v).reshape(1, *np.shape(v)[-2:]) for k, v in windows.items()})
+            windows = gate_brake_window(p.brake_gate, windows)
+        if p.pedal_map is not None:
+            windows = pedal_map_windows(p.pedal_map, windows)
         u = np.concatenate([np.ravel(windows[name]) for name, _, _ in p.inputs]).astype(np.float64, copy=False)
         idx = int(np.searchsorted(q["mids"], np.ravel(windows[p.gear_input])[-1], side="right")) \
             if p.gear_input is not None else 0
@@ -407,12 +426,47 @@ def gate_brake_window(gate: Mapping[str, Any], windows: Mapping[str, np.ndarray]
     return out
 
 
+def _derived(pedal: Mapping[str, Any] | None, transform: str) -> list[str]:
+    """The derived u inputs of the drive's pedal map: its ramps ("pedal_map") or its hyperbola ("pedal_power")."""
+    if pedal is None:
+        return []
+    if transform == "pedal_map":
+        return list(pedal["names"])
+    return [pedal["hyperbola"]["name"]] if transform == "pedal_power" and pedal.get("hyperbola") else []
+
+
+def pedal_map_windows(pedal: Mapping[str, Any], windows: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The windows plus the pedal map's ramp windows max(T - kappa_j, 0) over the newest `taps` command samples
+    and, with its hyperbola, T v_k / max(v, v_k) (the graph's `channels.drive_channel`), in the caller's
+    precision. Needs only numpy."""
+    out = dict(windows)
+    name, taps = pedal["command"], int(pedal["taps"])
+    if name not in out:
+        raise ExportError(f"fused evaluator: missing input '{name}'")
+    t = np.asarray(out[name])
+    if t.ndim != 3 or t.shape[1] < taps:
+        raise ExportError(f"fused evaluator: the pedal map needs '{name}' with at least {taps} samples")
+    x = t[:, -taps:, :].astype(np.float64)
+    for ramp, knot in zip(pedal["names"], pedal["knots"]):
+        out[ramp] = np.maximum(x - float(np.float32(knot)), 0.0).astype(t.dtype, copy=False)
+    hyp = pedal.get("hyperbola")
+    if hyp:  # T v_k / max(v, v_k) with the speed of each tap
+        if hyp["speed"] not in out or np.shape(out[hyp["speed"]])[1] < taps:
+            raise ExportError(f"fused evaluator: the pedal map needs '{hyp['speed']}' with at least {taps} samples")
+        v = np.asarray(out[hyp["speed"]], dtype=np.float64)[:, -taps:, :]
+        knee = float(np.float32(hyp["knee_mps"]))
+        out[hyp["name"]] = (x * knee / np.maximum(v, knee)).astype(t.dtype, copy=False)
+    return out
+
+
 def pack_windows(layout: Mapping[str, Any], windows: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The fused evaluator's inputs: u [N, n_u] (every window but the gear's, flattened as
     window[sample, dim], in `layout` order; the brake window motion-gated when the layout says so) and
     the newest gear sample [N]. Needs only numpy."""
     if layout.get("brake_gate"):
         windows = gate_brake_window(layout["brake_gate"], windows)
+    if layout.get("pedal_map"):
+        windows = pedal_map_windows(layout["pedal_map"], windows)
     parts = []
     for entry in layout["inputs"]:
         name, samples, dim = entry["name"], int(entry["samples"]), int(entry["dim"])

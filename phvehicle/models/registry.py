@@ -55,6 +55,8 @@ class FoldContext:
     rows: Callable[[str, int, int], np.ndarray]
     last_row: Callable[[str], slice]
     has_input: Callable[[str], bool]
+    # the fused evaluator's derived windows of one transform (e.g. "pedal_map"), computed when u is packed
+    derived: Callable[[str], list[str]] = lambda transform: []
 
 
 @dataclass(frozen=True)
@@ -167,17 +169,33 @@ def _drive_columns(spec: ModelSpec) -> dict[str, str]:
 
 def _drive_windows(spec: ModelSpec) -> dict[str, int]:
     out = {spec.drive.input: spec.n_h, "gear": 1}
-    return {**out, REGEN_INPUT: spec.n_h} if spec.drive.regen else out
+    if spec.drive.regen:
+        out[REGEN_INPUT] = spec.n_h
+    if spec.drive.pedal_map and spec.drive.pedal_power:  # one speed per tap for the hyperbola
+        out["vel"] = spec.n_h
+    return out
 
 
 def _drive_regressors(spec, w, scales):
     t = w[spec.drive.input][:, :, 0] / scales["trq_scale"]
     gear = np.rint(w["gear"][:, 0, 0])
     out = [(f"wd_g{g}", t * (gear == g)[:, None]) for g in spec.drive.gears]
-    if spec.drive.regen:
-        r = w[REGEN_INPUT][:, :, 0] / scales["trq_scale"]
-        out += [(f"wr_g{g}", r * (gear == g)[:, None]) for g in spec.drive.gears]
+    for prefix, x in _drive_extensions(spec, w):
+        r = x / scales["trq_scale"]
+        out += [(f"{prefix}_g{g}", r * (gear == g)[:, None]) for g in spec.drive.gears]
     return out, None
+
+
+def _drive_extensions(spec: ModelSpec, w: Mapping[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
+    """(kernel prefix, raw window [N, n_h]) of each extension of eq. (29): regeneration min(T, 0), the pedal
+    map's ramps max(T - kappa_j, 0) (`channels.pedal_ramps`)."""
+    out = [("wr", w[REGEN_INPUT][:, :, 0])] if spec.drive.regen else []
+    if spec.drive.pedal_map:
+        ramps = ch.pedal_ramps(w[spec.drive.input][:, :, 0], spec.drive.pedal_knots)
+        out += [(f"wp{j}", r) for j, r in enumerate(ramps, start=1)]
+        if spec.drive.pedal_power:
+            out.append(("wh", ch.pedal_hyperbola(w[spec.drive.input][:, :, 0], w["vel"][:, :, 0], spec.drive.pedal_knee_mps)))
+    return out
 
 
 def _drive_fold(fc: FoldContext) -> Fold:
@@ -185,10 +203,14 @@ def _drive_fold(fc: FoldContext) -> Fold:
     cols = np.zeros((fc.n_u, len(centers)))
     r = fc.rows(fc.spec.drive.input, n_h, n_h)
     rr = fc.rows(REGEN_INPUT, n_h, n_h) if fc.spec.drive.regen else None
+    pr = [(f"wp{j}", fc.rows(name, n_h, n_h)) for j, name in enumerate(fc.derived("pedal_map"), start=1)]
+    pr += [("wh", fc.rows(name, n_h, n_h)) for name in fc.derived("pedal_power")]
     for j, g in enumerate(centers):
         cols[r, j] = fc.params[f"wd_g{g}"].reshape(n_h) / fc.scales["trq_scale"]
         if rr is not None:
             cols[rr, j] = fc.params[f"wr_g{g}"].reshape(n_h) / fc.scales["trq_scale"]
+        for prefix, rows in pr:
+            cols[rows, j] = fc.params[f"{prefix}_g{g}"].reshape(n_h) / fc.scales["trq_scale"]
     return Fold(cols)
 
 
@@ -199,6 +221,14 @@ def _drive_quantities(spec, col, scales):
     if spec.drive.regen:
         out += [(f"regen_gain_g{g}", col(f"wd_g{g}").sum(axis=1) + col(f"wr_g{g}").sum(axis=1),
                  "m/s^2 per unit normalised command", None) for g in spec.drive.gears]
+    if spec.drive.pedal_map:  # the static map's slope above knot j: sum w_d + sum_{i<=j} sum w_pi
+        for g in spec.drive.gears:
+            slope = col(f"wd_g{g}").sum(axis=1)
+            for j in range(1, len(spec.drive.pedal_knots) + 1):
+                slope = slope + col(f"wp{j}_g{g}").sum(axis=1)
+                out.append((f"pedal_gain_g{g}_k{j}", slope, "m/s^2 per unit normalised command", None))
+            if spec.drive.pedal_power:
+                out.append((f"pedal_power_gain_g{g}", col(f"wh_g{g}").sum(axis=1), "m/s^2 per unit normalised command at the knee", None))
     return out
 
 

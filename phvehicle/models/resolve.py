@@ -7,6 +7,9 @@ A key left at "auto" (the default of `[drive|road|brake|grade] enabled`, `[drive
   a gear column: one kernel per gear the drive uses;
 - `[drive] regen`: a regeneration kernel on min(T, 0) for a single-speed drive whose command is negative
   on at least 5 % of the moving samples (`regen_auto`);
+- `[drive] pedal_map`: ramp kernels on max(T - kappa_j, 0) for a pedal-position command (unit %,
+  `pedal_auto`); their knots kappa_j are placed on the training range once the splits exist (`resolve_knots`);
+- `[drive] pedal_power`: with the pedal map on a single drive kernel, a kernel on T v_k / max(v, v_k);
 - no brake column: no brake channel (a warning: braking then has no dissipative channel);
 - no altitude: a flat road (a warning: the mean grade of the drive goes into the road load);
 - the residual reads only the features whose columns are present (`gear_onehot` only with gears).
@@ -65,6 +68,20 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
         drive_t = replace(drive_t, regen=on)
         if why:
             notes.append(why)
+    if "drive.pedal_map" in auto:
+        on, why = pedal_auto(drive, drive_t)
+        drive_t = replace(drive_t, pedal_map=on)
+        if why:
+            notes.append(why)
+    if "drive.pedal_knots" in auto and not drive_t.pedal_map:
+        drive_t = replace(drive_t, pedal_knots=())
+        auto = auto - {"drive.pedal_knots"}
+    if "drive.pedal_power" in auto:
+        drive_t = replace(drive_t, pedal_power=drive_t.pedal_map and drive_t.gears == SINGLE_SPEED)
+        if drive_t.pedal_power:
+            notes.append(f"a pedal command on a single drive kernel: one more kernel on T v_k / max(v, v_k), v_k = "
+                         f"{drive_t.pedal_knee_mps:g} m/s (the traction hyperbola of a power-limited drive or of gears "
+                         "the log does not show; docs/model.md, [drive] pedal_power)")
     if "road.enabled" in auto:
         road_t = replace(road_t, enabled=True)
     if "brake.enabled" in auto:
@@ -91,7 +108,8 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
         dropped = [f for f in RESIDUAL_FEATURES if f not in features]
         if dropped and spec.residual.enabled:
             notes.append(f"residual features follow the data: {', '.join(features)} (no {', '.join(dropped)})")
-    left = frozenset({"residual.bound_mps2"}) & auto  # needs the stage-1 error: `resolve_bound`
+    # the bound needs the stage-1 error (`resolve_bound`), the knots the training split (`resolve_knots`)
+    left = frozenset({"residual.bound_mps2", "drive.pedal_knots"}) & auto
     out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=left)
     return Resolution(out, notes, warnings)
 
@@ -114,6 +132,47 @@ def regen_auto(drive: Drive, drive_t: Any) -> tuple[bool, str | None]:
         return False, None
     return True, (f"the command is negative on {share:.0%} of the moving samples (regeneration): a second drive kernel "
                   "on min(T, 0) (wr_g1), so braking by the motor has its own gain (docs/model.md, [drive] regen)")
+
+
+PEDAL_UNITS = frozenset({"%", "pct", "percent"})  # a pedal or throttle position, not a force or a torque
+PEDAL_KNOT_FRACTIONS = (1 / 3, 2 / 3)  # knots of the linear spline, as fractions of the training range
+
+
+def command_unit(drive: Drive, column: str) -> str:
+    """The unit the log gives `column` (header or --columns), '' when none was found."""
+    units = {c.unit for c in drive.conversions if c.column == column}
+    return next(iter(units)) if len(units) == 1 else ""
+
+
+def pedal_auto(drive: Drive, drive_t: Any) -> tuple[bool, str | None]:
+    """`[drive] pedal_map = "auto"`: a nonlinear static map (ramp kernels) when the driveline command is a
+    pedal position, i.e. its unit is % (`throttle_ped_cmd(%)`, `--columns trq=Throttle:%`). An engine's
+    wheel force is a nonlinear function of the pedal (part-load map, torque curve); a torque command (N m,
+    or no unit: the data contract's torque) is a force up to the gear ratio and stays linear."""
+    if not (drive_t.enabled and drive.has(drive_t.input)):
+        return False, None
+    unit = command_unit(drive, drive_t.input)
+    if unit.strip().casefold() not in PEDAL_UNITS:
+        return False, None
+    return True, (f"the driveline command is a pedal position ({unit}): the drive adds ramp kernels on max(T - kappa_j, 0) "
+                  f"per gear, a linear spline of the pedal-to-force map (docs/model.md, [drive] pedal_map)")
+
+
+def resolve_knots(spec: ModelSpec, command: np.ndarray, train: np.ndarray) -> tuple[ModelSpec, str | None]:
+    """Fill `[drive] pedal_knots = "auto"`: kappa_j = lo + f_j (hi - lo) over the command's training range
+    [lo, hi], f_j = PEDAL_KNOT_FRACTIONS, rounded to float32 (as the graph holds constants)."""
+    if "drive.pedal_knots" not in spec.auto:
+        return spec, None
+    x = np.asarray(command, dtype=np.float64)[np.asarray(train, dtype=bool)]
+    lo, hi = (float(np.min(x)), float(np.max(x))) if x.size else (0.0, 0.0)
+    if not hi > lo:
+        raise DataError(f"command '{spec.drive.input}' is constant on the training segment: the pedal map has no range "
+                        "to place its knots on; set [drive] pedal_map = false")
+    knots = tuple(float(np.float32(lo + f * (hi - lo))) for f in PEDAL_KNOT_FRACTIONS)
+    drive_t = replace(spec.drive, pedal_knots=knots)
+    note = (f"pedal map knots {', '.join(f'{k:.4g}' for k in knots)} (at {', '.join(f'{f:.2f}' for f in PEDAL_KNOT_FRACTIONS)} "
+            f"of the command's training range {lo:.4g}..{hi:.4g})")
+    return spec.replace(drive=drive_t, auto=spec.auto - {"drive.pedal_knots"}), note
 
 
 def complete_drive(spec: ModelSpec, drive: Drive) -> Drive:

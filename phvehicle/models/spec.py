@@ -40,13 +40,15 @@ MAX_N_H = 100  # 5 s of history at 20 Hz (the paper uses 25); the regressors gro
 MAX_SMOOTHING_M = 10_000.0
 MAX_RESIDUAL_BOUND = 10.0  # m/s^2, about 1 g (the paper's B is 0.45)
 MAX_HIDDEN, MAX_LAYERS = 1024, 8
+MAX_KNEE_SPEED = 30.0  # m/s: the hyperbola's knee lies inside the speed range of a road vehicle
+MAX_PEDAL_KNOTS = 4  # each knot adds one n_h-tap kernel per gear
 MAX_GATE_SPEED = 5.0  # m/s: the brake's motion gate is a standstill detector, not a speed schedule
 
 AUTO = "auto"
 # Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
 # Until then they hold the placeholder below, the paper's full model (what `model show` displays).
-AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "drive.regen", "road.enabled", "brake.enabled", "grade.enabled",
-                       "grade.mode", "residual.features"})
+AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "drive.regen", "drive.pedal_map", "drive.pedal_knots", "drive.pedal_power",
+                       "road.enabled", "brake.enabled", "grade.enabled", "grade.mode", "residual.features"})
 # keys that accept "auto" when written, but whose default is a value (the paper's)
 OPT_IN_AUTO = frozenset({"residual.bound_mps2"})
 # [residual] bound_mps2 = "auto": the paper's B = 0.45 m/s^2 is 4.1 times its structured baseline's error
@@ -57,6 +59,9 @@ PAPER_BOUND_MPS2, PAPER_FIR_RMSE = 0.45, 0.1087
 def auto_bound(rmse_backbone: float) -> float:
     """B for `bound_mps2 = "auto"`: max(0.45, 0.45 x RMSE_FIR / 0.1087), capped at MAX_RESIDUAL_BOUND."""
     return float(min(max(PAPER_BOUND_MPS2, PAPER_BOUND_MPS2 * rmse_backbone / PAPER_FIR_RMSE), MAX_RESIDUAL_BOUND))
+
+FLOAT_LISTS = {"drive.pedal_knots": float}  # list keys whose (empty) default does not show the item type
+
 
 class SpecError(ValueError):
     """An invalid model description; the message names the file and the key."""
@@ -78,6 +83,17 @@ class DriveSpec:
     # backward power flow through the driveline); "auto" (the default) turns it on for a single-speed drive
     # whose command is negative on at least 5 % of the moving samples (resolve.py)
     regen: bool = False
+    # eq. (29) extended: per gear, further kernels on the ramps max(T - kappa_j, 0) of the command (a linear
+    # regression spline of the static pedal-to-force map); "auto" turns it on for a pedal-position command
+    # (unit %), whose map to wheel force is nonlinear (resolve.pedal_auto)
+    pedal_map: bool = False
+    # the knots kappa_j in the command's unit; "auto": at PEDAL_KNOT_FRACTIONS of its training range, stored
+    # resolved in the run (resolve.resolve_knots)
+    pedal_knots: tuple[float, ...] = ()
+    # with the pedal map, one more kernel per gear on T v_k / max(v, v_k) (the traction hyperbola of a power-
+    # limited drive, F = P / v); "auto": on for a single drive kernel (no gear signal, resolve.pedal_auto)
+    pedal_power: bool = False
+    pedal_knee_mps: float = 5.0  # v_k of the hyperbola: below it the force follows the pedal alone
 
 
 @dataclass(frozen=True)
@@ -245,6 +261,10 @@ def _build_section(cls: type, section: str, table: dict[str, Any], source: str) 
     return cls(**values)
 
 
+def _item_type(section: str, key: str, default: tuple) -> type:
+    return FLOAT_LISTS.get(f"{section}.{key}", type(default[0]) if default else str)
+
+
 def _coerce(section: str, key: str, value: Any, default: Any, source: str) -> Any:
     where = f"{source}: [{section}] {key}"
     if isinstance(default, bool):
@@ -257,7 +277,9 @@ def _coerce(section: str, key: str, value: Any, default: Any, source: str) -> An
     elif isinstance(default, str):
         ok = isinstance(value, str)
     elif isinstance(default, tuple):
-        item_type = type(default[0]) if default else str
+        if FLOAT_LISTS.get(f"{section}.{key}") is float and isinstance(value, list):  # integers are numbers too
+            value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value]
+        item_type = _item_type(section, key, default)
         ok = isinstance(value, list) and all(
             isinstance(v, item_type) and not isinstance(v, bool) for v in value
         )
@@ -265,7 +287,7 @@ def _coerce(section: str, key: str, value: Any, default: Any, source: str) -> An
     else:  # pragma: no cover
         ok = True
     if not ok:
-        expected = f"a list of {type(default[0]).__name__}" if isinstance(default, tuple) else type(default).__name__
+        expected = f"a list of {_item_type(section, key, default).__name__}" if isinstance(default, tuple) else type(default).__name__
         expected += ' or "auto"' if f"{section}.{key}" in AUTO_KEYS | OPT_IN_AUTO else ""
         raise SpecError(f"{where} must be {expected}, got {value!r}")
     return value
@@ -293,6 +315,13 @@ def _validate(spec: ModelSpec) -> None:
             raise SpecError(f"{src}: [drive] gears must be distinct integers >= 1, got {list(g)}")
         if list(g) != sorted(g):
             raise SpecError(f"{src}: [drive] gears must be sorted, got {list(g)}")
+    if not (math.isfinite(spec.drive.pedal_knee_mps) and 0 < spec.drive.pedal_knee_mps <= MAX_KNEE_SPEED):
+        raise SpecError(f"{src}: [drive] pedal_knee_mps must be in (0, {MAX_KNEE_SPEED:g}] m/s, got {spec.drive.pedal_knee_mps}")
+    k = spec.drive.pedal_knots
+    if spec.drive.pedal_map and "drive.pedal_knots" not in spec.auto and not (
+            0 < len(k) <= MAX_PEDAL_KNOTS and all(math.isfinite(x) for x in k) and all(a < b for a, b in zip(k, k[1:]))):
+        raise SpecError(f"{src}: [drive] pedal_knots must be 1 to {MAX_PEDAL_KNOTS} finite, increasing command values "
+                        f"(or \"auto\") with pedal_map on, got {list(k)}")
     if spec.road.enabled:
         bad = [t for t in spec.road.terms if t not in ROAD_TERMS]
         if bad or not spec.road.terms or len(set(spec.road.terms)) != len(spec.road.terms):

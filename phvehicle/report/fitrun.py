@@ -28,6 +28,12 @@ from phvehicle.training.stage1 import MIN_GEAR_WINDOWS
 Log = Callable[[str], None]
 
 
+def _pedal_names(spec: Any) -> list[str]:
+    """The pedal map's kernels: wp<j>_g<G> per knot and gear, wh_g<G> with the traction hyperbola."""
+    out = [f"wp{j}_g{g}" for g in spec.drive.gears for j in range(1, len(spec.drive.pedal_knots) + 1)]
+    return out + ([f"wh_g{g}" for g in spec.drive.gears] if spec.drive.pedal_power else [])
+
+
 def parameters_block(result: FitResult) -> dict[str, Any]:
     """Identified parameters in acceleration units and as coast-down A [N], C [N/(m/s)^2]."""
     v, spec = result.values, result.spec
@@ -44,11 +50,15 @@ def parameters_block(result: FitResult) -> dict[str, Any]:
     out["drive_kernels"] = {str(g): np.ravel(v[f"wd_g{g}"]).tolist() for g in spec.drive.gears if f"wd_g{g}" in v}
     if spec.drive.regen:
         out["regen_kernels"] = {str(g): np.ravel(v[f"wr_g{g}"]).tolist() for g in spec.drive.gears if f"wr_g{g}" in v}
+    if spec.drive.pedal_map:
+        out["pedal_knots"] = list(spec.drive.pedal_knots)
+        out["pedal_kernels"] = {n: np.ravel(v[n]).tolist() for n in _pedal_names(spec) if n in v}
     out["brake_kernel"] = np.ravel(v["wb"]).tolist() if "wb" in v else None
     if "wg" in v:
         out["grade_window_weights"] = np.ravel(v["wg"]).tolist()
         out["grade_window_bias"] = float(np.ravel(v["bg"])[0])
-    shown = {"c0", "c1", "c2", "wb", "wg", "bg"} | {f"w{x}_g{g}" for g in spec.drive.gears for x in "dr"}
+    shown = {"c0", "c1", "c2", "wb", "wg", "bg"} | {f"w{x}_g{g}" for g in spec.drive.gears for x in "dr"} \
+        | set(_pedal_names(spec))
     for name, info in result.model.params.items():  # the backbone parameters of any further channel kind
         if name not in shown and name in v and info.constraint != "zero" and kind(info.channel).backbone:
             x = np.ravel(v[name])

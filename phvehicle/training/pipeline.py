@@ -23,7 +23,8 @@ from phvehicle.datasets.windows import valid_ends
 from phvehicle.models.features import FeatureMap
 from phvehicle.models.postprocess import clamp_parameters
 from phvehicle.models.registry import kind
-from phvehicle.models.resolve import bound_candidates, bound_spec, complete_drive, resolve_bound, resolve_spec
+from phvehicle.models.resolve import (bound_candidates, bound_spec, complete_drive, resolve_bound, resolve_knots,
+                                      resolve_spec)
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
 from phvehicle.training import checks, identifiability, robust, stage1, stage2
@@ -151,6 +152,8 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     drive = complete_drive(spec, drive)
     check_drive(spec, drive)
     prep = prepare(drive, spec.grade.smoothing_m, split=cfg.split, acc_frame=cfg.acc_frame)
+    spec, knots = resolve_knots(spec, drive.column(spec.drive.input), prep.splits.train) \
+        if "drive.pedal_knots" in spec.auto else (spec, None)
     template = build_vehicle(spec, prep.scales, seed=cfg.seed)
     ends = protocol_ends(prep, max(template.windows.values()), cfg.min_speed_mps)
     if min(len(ends.fit), len(ends.monitor), len(ends.val)) == 0:
@@ -165,7 +168,7 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
                         f"({', '.join(str(gears[g]) for g in weak)}): their kernels stay near zero (ridge) and are flagged")
     if drive.has("brk") and spec.brake.enabled and not np.any(drive.column("brk")[prep.splits.train] > 0):
         warnings.append("no braking in the training segment: the brake kernel is not identified (it stays 0)")
-    notes = list(resolution.notes)
+    notes = list(resolution.notes) + ([knots] if knots else [])
     if lag.applied:
         notes.append(f"acc lags dv/dt by {lag.seconds:.2f} s (correlation {lag.corr_at_zero:.2f} at 0, {lag.corr_at_lag:.2f} "
                      f"at the lag): shifted back ({lag.how})")
