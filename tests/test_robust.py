@@ -10,7 +10,7 @@ from phvehicle.models.spec import spec_from_dict
 from phvehicle.models.vehicle import build_vehicle
 from phvehicle.training import robust, stage1
 from phvehicle.training.nnfit import History
-from phvehicle.training.regressors import backbone_regressors
+from phvehicle.training.regressors import Regression, backbone_regressors
 from phvehicle.training.stage2 import ResidualSet, backbone_loss, select_epoch
 
 
@@ -91,3 +91,59 @@ def test_many_downweighted_windows_are_explained_by_their_sign():
     up = robust_warnings(s1(330, 0.28))[0]
     assert "33%" in up and "above the model" in up and "+0.280" in up
     assert "below the model" in robust_warnings(s1(400, -0.3))[0]
+
+
+def test_normal_equations_path_equals_the_qr_irls():
+    """The fast iterations (row-grouped Phi^T W Phi, Cholesky + BVLS) reach the QR reference's weights
+    and parameters (same stop rule) on a problem with 12 % one-sided outliers, to 1e-10 (measured: 7e-16,
+    since the reported solve is the QR one at the final weights; the weights agree to 5e-14)."""
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged()
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    fast = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10)
+    ref = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10, gram=False)
+    assert fast.robust["iterations_per_stage"] == ref.robust["iterations_per_stage"]
+    np.testing.assert_array_equal(fast.weights == 0, ref.weights == 0)
+    np.testing.assert_allclose(fast.weights, ref.weights, atol=1e-10)
+    for name in ref.values:
+        np.testing.assert_allclose(fast.values[name], ref.values[name], atol=1e-10, err_msg=name)
+    assert abs(fast.cond - ref.cond) < 1e-9 * ref.cond
+
+
+def test_row_groups_give_the_dense_weighted_gram():
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged(n=3000)
+    reg = backbone_regressors(spec, SCALES, series, ends)
+    w = np.random.default_rng(1).random(ends.size)
+    g = np.zeros((reg.phi.shape[1],) * 2)
+    groups = robust._row_groups(reg)
+    assert len(groups) > 1 and sum(len(rows) for rows, _, _ in groups) == ends.size
+    for rows, cols, sub in groups:
+        g[np.ix_(cols, cols)] += (sub.T * w[rows]) @ sub
+    dense = (reg.phi.T * w) @ reg.phi
+    np.testing.assert_allclose(g, dense, rtol=0, atol=1e-12 * np.abs(dense).max())
+
+
+def test_ill_conditioned_normal_equations_fall_back_to_qr():
+    """Without the ridge, cond(Phi^T W Phi) is cond(Phi)^2: beyond GRAM_MAX_COND the normal equations
+    are refused (and the IRLS takes the QR path)."""
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged(n=3000)
+    reg = backbone_regressors(spec, SCALES, series, ends)
+    x = reg.phi.copy()
+    x[:, 1] = x[:, 0] + 1e-6 * x[:, 1]  # two taps almost collinear
+    reg = Regression(x, reg.fixed, reg.blocks)
+    g = x.T @ x / ends.size
+    assert robust._gram_solve(g, x.T @ target / ends.size, reg, vm.params, 0.0) is None
+    assert robust._gram_solve(g, x.T @ target / ends.size, reg, vm.params, 3e-5) is not None
+
+
+def test_irls_stops_early_on_a_well_posed_problem():
+    """MASS::rlm's rule ends both weight functions long before MAX_ITER when the outliers are clear."""
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged()
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    res = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10)
+    per = res.robust["iterations_per_stage"]
+    assert res.robust["converged"] and set(per) == {"huber", "tukey"}, res.robust
+    assert max(per.values()) < robust.MAX_ITER and res.robust["last_residual_change"] <= robust.ACC, per
+    # a tighter tolerance runs twice as long and moves c0 (truth 0.15 m/s^2) by ~5e-6 m/s^2
+    tight = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10, acc=1e-8)
+    assert tight.robust["iterations"] > res.robust["iterations"]
+    assert abs(tight.values["c0"][0] - res.values["c0"][0]) < 2e-5

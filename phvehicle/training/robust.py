@@ -19,16 +19,23 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
+from scipy.linalg import solve_triangular
+from scipy.optimize import lsq_linear
 
 from phvehicle.models.channels import ParamInfo
 from phvehicle.training.regressors import Regression
-from phvehicle.training.stage1 import BLOCK, Stage1Result, _fold, _solve_reduced
+from phvehicle.training.stage1 import BLOCK, Stage1Result, _bounds, _fold, _solve_reduced
 
 WEIGHTS = ("huber", "tukey")
 TUNING = {"huber": 1.345, "tukey": 4.685}
 MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian from its median absolute deviation
-MAX_ITER = 50
-TOL = 1e-6  # largest weight change that ends the iterations
+MAX_ITER = 50  # per weight function
+# Stop rule of MASS::rlm (Venables & Ripley, Modern Applied Statistics with S, 4th ed. 2002, sec. 6.5;
+# rlm's defaults acc = 1e-4, test.vec = "resid"): ||r_i - r_(i-1)|| / ||r_(i-1)|| <= ACC.
+ACC = 1e-4
+# The iterations solve the normal equations while cond(Phi^T W Phi / sum w + lambda I) <= GRAM_MAX_COND
+# (the solution then keeps ~8 of float64's 16 digits); above it, the QR path.
+GRAM_MAX_COND = 1e8
 CACHE_BYTES = 256 * 2 ** 20  # regressor blocks are kept in memory below this size, rebuilt above it
 DOWNWEIGHTED = 0.5  # a window with w below this counts as downweighted in the report
 # An unexplained braking event ramps in and out (brake pressure rise and release take 0.2-0.5 s): the
@@ -76,19 +83,63 @@ def event_mask(ends: np.ndarray, flagged: np.ndarray, margin: int, min_run: int 
     return out
 
 
+def _row_groups(reg: Regression) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The rows of one block of regressors grouped by which parameter blocks are nonzero (a window in gear
+    3 has zeros in every other gear's kernel, one without braking in the brake window): (rows, columns,
+    Phi[rows][:, columns]). Phi^T W Phi is the sum of the groups' products on their columns, exactly."""
+    names = list(reg.blocks)
+    if not names or reg.phi.shape[0] == 0:
+        return []
+    active = np.stack([np.any(reg.phi[:, reg.blocks[n]] != 0, axis=1) for n in names], axis=1)
+    patterns, which = np.unique(active, axis=0, return_inverse=True)
+    groups = []
+    for k, pattern in enumerate(patterns):
+        cols = [np.arange(reg.blocks[n].start, reg.blocks[n].stop) for n, on in zip(names, pattern) if on]
+        if cols:
+            rows, cols_k = np.flatnonzero(which.ravel() == k), np.concatenate(cols)
+            groups.append((rows, cols_k, reg.phi[np.ix_(rows, cols_k)]))
+    return groups
+
+
+def _gram_solve(gram: np.ndarray, rhs: np.ndarray, reg: Regression, infos: dict[str, ParamInfo],
+                lam: float) -> np.ndarray | None:
+    """theta of eq. (41)-(42) from the weighted normal equations (Phi^T W Phi / sum w, Phi^T W y / sum w):
+    BVLS on the Cholesky factor L^T of H = Phi^T W Phi / sum w + lambda I, with L^T theta = L^-1 Phi^T W y /
+    sum w, which has the objective of the QR path up to a constant. None when cond(H) > GRAM_MAX_COND,
+    where squaring the condition number would cost digits the QR path keeps."""
+    p = gram.shape[0]
+    h = gram + lam * np.eye(p)
+    if not (lam > 0 and (np.trace(gram) + lam) / lam <= GRAM_MAX_COND):  # the ridge bounds cond(H) by this
+        ev = np.linalg.eigvalsh(h)
+        if not (ev[0] > 0 and ev[-1] / ev[0] <= GRAM_MAX_COND):
+            return None
+    chol = np.linalg.cholesky(h)
+    z = solve_triangular(chol, rhs, lower=True)
+    lo, hi = _bounds(reg, infos)
+    return lsq_linear(chol.T, z, bounds=(lo, hi), method="bvls").x
+
+
 def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
                       infos: dict[str, ParamInfo], lam: float, kind: str, gear_at_ends: np.ndarray | None = None,
-                      gears: tuple[int, ...] = (), block: int = BLOCK, margin: int = 0) -> Stage1Result:
+                      gears: tuple[int, ...] = (), block: int = BLOCK, margin: int = 0, acc: float = ACC,
+                      gram: bool = True) -> Stage1Result:
     """Eq. (41)-(42) with robust weights (`kind` in WEIGHTS); `Stage1Result.weights` holds the final w_k
     per window (in `ends` order), `robust` the scale, the iterations and how many windows were downweighted.
     With Tukey weights and `margin` > 0 (window ends; the pipeline passes EVENT_MARGIN_S), the windows within
-    `margin` of a downweighted run get weight 0 too, and the solve is repeated once."""
+    `margin` of a downweighted run get weight 0 too, and the solve is repeated once.
+
+    Each weight function iterates until the residuals' relative change ||r_i - r_(i-1)|| / ||r_(i-1)|| is
+    at most `acc` (MASS::rlm's rule, default 1e-4) or MAX_ITER iterations. With `gram` the iterations solve
+    the weighted normal equations (`_gram_solve`, falling back to the QR path when ill-conditioned); the
+    reported solve, at the final weights, is always the blocked QR of `stage1`. `gram=False` is the QR
+    path throughout (the reference)."""
     if kind not in WEIGHTS:
         raise ValueError(f"robust stage 1: weight must be one of {WEIGHTS}, got {kind!r}")
     n = len(ends)
     chunks = [slice(lo, lo + block) for lo in range(0, max(n, 1), block)]
     p_guess = len(regressors(ends[:1]).phi[0]) if n else 0
     cache: list[Regression] | None = [] if n * max(p_guess, 1) * 8 <= CACHE_BYTES else None
+    group_cache: dict[int, list] = {}
 
     def phi(i: int) -> Regression:
         if cache is not None and i < len(cache):
@@ -98,7 +149,28 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
             cache.append(reg)
         return reg
 
-    def solve(w: np.ndarray) -> tuple[Stage1Result, np.ndarray]:
+    def groups(i: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        if i in group_cache:
+            return group_cache[i]
+        out = _row_groups(phi(i))
+        if cache is not None:
+            group_cache[i] = out
+        return out
+
+    def residuals(theta: np.ndarray) -> np.ndarray:
+        r = np.empty(n)
+        for i, sl in enumerate(chunks):
+            reg_i = phi(i)
+            if gram:
+                r_i = target[sl] - reg_i.fixed
+                for rows, cols, sub in groups(i):
+                    r_i[rows] -= sub @ theta[cols]
+                r[sl] = r_i
+            else:
+                r[sl] = target[sl] - reg_i.fixed - reg_i.phi @ theta
+        return r
+
+    def solve_qr(w: np.ndarray) -> tuple[Stage1Result, np.ndarray]:
         scale = np.sqrt(w / max(float(w.sum()), 1e-300))
         r_aug, reg = None, None
         for i, sl in enumerate(chunks):
@@ -106,16 +178,35 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
             r_aug = _fold(r_aug, reg.phi, target[sl] - reg.fixed, scale[sl])
         res = _solve_reduced(r_aug, reg, n, infos, lam, gear_at_ends, gears)
         theta = reg.pack(res.values)
-        r = np.empty(n)
-        for i, sl in enumerate(chunks):
-            reg_i = phi(i)
-            r[sl] = target[sl] - reg_i.fixed - reg_i.phi @ theta
-        return res, r
+        return res, theta
 
+    def solve_fast(w: np.ndarray) -> tuple[Stage1Result | None, np.ndarray]:
+        """theta at weights w: the normal equations (accumulated per block) when well-conditioned."""
+        sw = max(float(w.sum()), 1e-300)
+        p = phi(0).phi.shape[1]
+        g, b = np.zeros((p, p)), np.zeros(p)
+        for i, sl in enumerate(chunks):
+            reg = phi(i)
+            y, w_i = target[sl] - reg.fixed, w[sl] / sw
+            for rows, cols, sub in groups(i):
+                pw = sub.T * w_i[rows]
+                g[np.ix_(cols, cols)] += pw @ sub
+                b[cols] += pw @ y[rows]
+        theta = _gram_solve(g, b, reg, infos, lam) if p else None
+        if theta is None:
+            return solve_qr(w)
+        return None, theta
+
+    step = solve_fast if gram else solve_qr
     w = np.ones(n)
-    res, r = solve(w)
+    res, theta = solve_qr(w)  # the plain LSQ start, as reported by `stage1`
+    solved = True  # `res` is the QR solve at the current weights
+    r = residuals(theta)
     history: list[dict[str, float]] = []
+    per_stage: dict[str, int] = {}
+    converged = True
     for stage in (["huber"] if kind == "huber" else ["huber", "tukey"]):
+        per_stage[stage], done = 0, False
         for _ in range(MAX_ITER):
             sigma = robust_scale(r)
             w_new = weight(stage, r / sigma)
@@ -123,22 +214,34 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
                 break
             change = float(np.max(np.abs(w_new - w))) if n else 0.0
             w = w_new
-            res, r = solve(w)
-            history.append({"weight": stage, "sigma": sigma, "max_weight_change": change})
-            if change < TOL:
+            res_i, theta = step(w)
+            res, solved = (res_i, True) if res_i is not None else (res, False)
+            r_old, r = r, residuals(theta)
+            delta = float(np.sqrt(np.sum((r - r_old) ** 2) / max(float(np.sum(r_old ** 2)), 1e-20)))
+            per_stage[stage] += 1
+            history.append({"weight": stage, "sigma": sigma, "max_weight_change": change, "residual_change": delta})
+            if delta <= acc:
+                done = True
                 break
+        converged = converged and done
     widened = 0
     if kind == "tukey" and margin > 0:
         low = w < DOWNWEIGHTED
         events = event_mask(ends, low, margin, max(1, margin * EVENT_MIN_S / EVENT_MARGIN_S))
         widened = int(np.sum(events & ~low))
         w = np.where(events, 0.0, w)
-        res, r = solve(w)
+        solved = False
+    if not solved:
+        res, theta = solve_qr(w)  # the reported solve: the blocked QR at the final weights
+        r = residuals(theta)
     res.weights = w
     res.rmse_fit = float(np.sqrt(np.mean(r ** 2))) if n else 0.0
     res.robust = {
         "weight": kind, "tuning_constant": TUNING[kind], "scale_mps2": robust_scale(r),
-        "iterations": len(history), "windows": n, "event_margin_windows": margin if kind == "tukey" else 0,
+        "iterations": len(history), "iterations_per_stage": per_stage, "converged": converged,
+        "stop_rule": f"relative residual change <= {acc:g} (MASS::rlm), at most {MAX_ITER} per weight function",
+        "last_residual_change": history[-1]["residual_change"] if history else 0.0,
+        "windows": n, "event_margin_windows": margin if kind == "tukey" else 0,
         "widened": widened,
         "downweighted": int(np.sum(w < DOWNWEIGHTED)), "rejected": int(np.sum(w == 0.0)),
         "effective_windows": float(w.sum()), "rmse_fit_weighted": float(np.sqrt(np.sum(w * r ** 2) / max(w.sum(), 1e-300))),

@@ -79,6 +79,15 @@ def solve_lsq_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.nd
     return _solve_reduced(r_aug, reg, n, infos, lam, gear_at_ends, gears)
 
 
+def _bounds(reg: Regression, infos: dict[str, ParamInfo]) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of theta (eq. 42), column by column."""
+    p = reg.phi.shape[1]
+    lo, hi = np.full(p, -np.inf), np.full(p, np.inf)
+    for name, sl in reg.blocks.items():
+        lo[sl], hi[sl] = infos[name].bounds()
+    return lo, hi
+
+
 def _solve_reduced(r_aug: np.ndarray, reg: Regression, n: int, infos: dict[str, ParamInfo], lam: float,
                    gear_at_ends: np.ndarray | None, gears: tuple[int, ...]) -> Stage1Result:
     """The bounded ridge solve on the (p+1) x (p+1) factor R of [Phi | y] / sqrt(N).
@@ -90,11 +99,7 @@ def _solve_reduced(r_aug: np.ndarray, reg: Regression, n: int, infos: dict[str, 
     p = r_aug.shape[1] - 1
     r_aug = np.vstack([r_aug, np.zeros((p + 1 - r_aug.shape[0], p + 1))]) if r_aug.shape[0] < p + 1 else r_aug
     r_phi, q = r_aug[:p, :p], r_aug[:p, p]
-    lo = np.full(p, -np.inf)
-    hi = np.full(p, np.inf)
-    for name, sl in reg.blocks.items():
-        b_lo, b_hi = infos[name].bounds()
-        lo[sl], hi[sl] = b_lo, b_hi
+    lo, hi = _bounds(reg, infos)
     if p == 0:
         theta, cond, cond_ridge, solver = np.zeros(0), 1.0, 1.0, {"status": 1, "message": "no parameters", "iterations": 0}
     else:
