@@ -129,10 +129,26 @@ def test_ill_conditioned_normal_equations_fall_back_to_qr():
     reg = backbone_regressors(spec, SCALES, series, ends)
     x = reg.phi.copy()
     x[:, 1] = x[:, 0] + 1e-6 * x[:, 1]  # two taps almost collinear
-    reg = Regression(x, reg.fixed, reg.blocks)
-    g = x.T @ x / ends.size
-    assert robust._gram_solve(g, x.T @ target / ends.size, reg, vm.params, 0.0) is None
-    assert robust._gram_solve(g, x.T @ target / ends.size, reg, vm.params, 3e-5) is not None
+    bounds = stage1._bounds(Regression(x, reg.fixed, reg.blocks), vm.params)
+    g, b = x.T @ x / ends.size, x.T @ target / ends.size
+    assert robust._gram_solve(g, b, bounds, 0.0) is None
+    assert robust._gram_solve(g, b, bounds, 3e-5) is not None
+    collinear = lambda e: Regression(x[e - 30], reg.fixed[e - 30], reg.blocks)  # noqa: E731
+    fast = robust.solve_irls_blocks(collinear, ends, target, vm.params, 1e-12, "huber", block=1000)
+    ref = robust.solve_irls_blocks(collinear, ends, target, vm.params, 1e-12, "huber", block=1000, gram=False)
+    # every iteration took the QR path: the weights differ by the rounding of the residuals only (1e-10)
+    np.testing.assert_allclose(fast.weights, ref.weights, rtol=0, atol=1e-8)
+
+
+def test_regressors_rebuilt_above_the_cache_size_give_the_same_fit(monkeypatch):
+    spec, vm, truth, series, ends, target, hit = _braking_unlogged(n=3000)
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    kept = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10)
+    monkeypatch.setattr(robust, "CACHE_BYTES", 0)
+    rebuilt = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10)
+    np.testing.assert_array_equal(kept.weights, rebuilt.weights)
+    for name in kept.values:
+        np.testing.assert_array_equal(kept.values[name], rebuilt.values[name])
 
 
 def test_irls_stops_early_on_a_well_posed_problem():

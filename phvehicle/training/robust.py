@@ -101,8 +101,7 @@ def _row_groups(reg: Regression) -> list[tuple[np.ndarray, np.ndarray, np.ndarra
     return groups
 
 
-def _gram_solve(gram: np.ndarray, rhs: np.ndarray, reg: Regression, infos: dict[str, ParamInfo],
-                lam: float) -> np.ndarray | None:
+def _gram_solve(gram: np.ndarray, rhs: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], lam: float) -> np.ndarray | None:
     """theta of eq. (41)-(42) from the weighted normal equations (Phi^T W Phi / sum w, Phi^T W y / sum w):
     BVLS on the Cholesky factor L^T of H = Phi^T W Phi / sum w + lambda I, with L^T theta = L^-1 Phi^T W y /
     sum w, which has the objective of the QR path up to a constant. None when cond(H) > GRAM_MAX_COND,
@@ -115,8 +114,7 @@ def _gram_solve(gram: np.ndarray, rhs: np.ndarray, reg: Regression, infos: dict[
             return None
     chol = np.linalg.cholesky(h)
     z = solve_triangular(chol, rhs, lower=True)
-    lo, hi = _bounds(reg, infos)
-    return lsq_linear(chol.T, z, bounds=(lo, hi), method="bvls").x
+    return lsq_linear(chol.T, z, bounds=bounds, method="bvls").x
 
 
 def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
@@ -129,44 +127,48 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
     `margin` of a downweighted run get weight 0 too, and the solve is repeated once.
 
     Each weight function iterates until the residuals' relative change ||r_i - r_(i-1)|| / ||r_(i-1)|| is
-    at most `acc` (MASS::rlm's rule, default 1e-4) or MAX_ITER iterations. With `gram` the iterations solve
-    the weighted normal equations (`_gram_solve`, falling back to the QR path when ill-conditioned); the
-    reported solve, at the final weights, is always the blocked QR of `stage1`. `gram=False` is the QR
-    path throughout (the reference)."""
+    at most `acc` (MASS::rlm's rule, default ACC) or MAX_ITER times. With `gram` the iterations solve the
+    weighted normal equations, accumulated per block and row group (`_row_groups`, `_gram_solve`; the
+    QR path when ill-conditioned), and only the row groups are kept; the start (plain LSQ) and the
+    reported solve at the final weights are the blocked QR of `stage1`. `gram=False` is the QR path
+    throughout, the reference. Regressors are kept in memory below CACHE_BYTES, rebuilt above it."""
     if kind not in WEIGHTS:
         raise ValueError(f"robust stage 1: weight must be one of {WEIGHTS}, got {kind!r}")
     n = len(ends)
     chunks = [slice(lo, lo + block) for lo in range(0, max(n, 1), block)]
-    p_guess = len(regressors(ends[:1]).phi[0]) if n else 0
-    cache: list[Regression] | None = [] if n * max(p_guess, 1) * 8 <= CACHE_BYTES else None
-    group_cache: dict[int, list] = {}
+    probe = regressors(ends[:1]) if n else None
+    keep = n * max(probe.phi.shape[1] if n else 0, 1) * 8 <= CACHE_BYTES
+    dense: dict[int, Regression] = {}  # the reference path's cache
+    grouped: dict[int, tuple[np.ndarray, list]] = {}  # the fast path's: (a_bar - fixed, row groups)
 
     def phi(i: int) -> Regression:
-        if cache is not None and i < len(cache):
-            return cache[i]
+        if i in dense:
+            return dense[i]
         reg = regressors(ends[chunks[i]])
-        if cache is not None:
-            cache.append(reg)
+        if keep and not gram:
+            dense[i] = reg
+        if keep and gram and i not in grouped:
+            grouped[i] = (target[chunks[i]] - reg.fixed, _row_groups(reg))
         return reg
 
-    def groups(i: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        if i in group_cache:
-            return group_cache[i]
-        out = _row_groups(phi(i))
-        if cache is not None:
-            group_cache[i] = out
-        return out
+    def groups(i: int) -> tuple[np.ndarray, list]:
+        if i not in grouped:
+            reg = phi(i)  # keeps its row groups when `keep`
+            if i not in grouped:
+                return target[chunks[i]] - reg.fixed, _row_groups(reg)
+        return grouped[i]
 
     def residuals(theta: np.ndarray) -> np.ndarray:
         r = np.empty(n)
         for i, sl in enumerate(chunks):
-            reg_i = phi(i)
             if gram:
-                r_i = target[sl] - reg_i.fixed
-                for rows, cols, sub in groups(i):
+                y, groups_i = groups(i)
+                r_i = y.copy()
+                for rows, cols, sub in groups_i:
                     r_i[rows] -= sub @ theta[cols]
                 r[sl] = r_i
             else:
+                reg_i = phi(i)
                 r[sl] = target[sl] - reg_i.fixed - reg_i.phi @ theta
         return r
 
@@ -177,29 +179,26 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
             reg = phi(i)
             r_aug = _fold(r_aug, reg.phi, target[sl] - reg.fixed, scale[sl])
         res = _solve_reduced(r_aug, reg, n, infos, lam, gear_at_ends, gears)
-        theta = reg.pack(res.values)
-        return res, theta
+        return res, reg.pack(res.values)
 
     def solve_fast(w: np.ndarray) -> tuple[Stage1Result | None, np.ndarray]:
-        """theta at weights w: the normal equations (accumulated per block) when well-conditioned."""
+        """theta at weights w by the normal equations; (Stage1Result, theta) of the QR path when refused."""
         sw = max(float(w.sum()), 1e-300)
-        p = phi(0).phi.shape[1]
         g, b = np.zeros((p, p)), np.zeros(p)
         for i, sl in enumerate(chunks):
-            reg = phi(i)
-            y, w_i = target[sl] - reg.fixed, w[sl] / sw
-            for rows, cols, sub in groups(i):
+            y, groups_i = groups(i)
+            w_i = w[sl] / sw
+            for rows, cols, sub in groups_i:
                 pw = sub.T * w_i[rows]
                 g[np.ix_(cols, cols)] += pw @ sub
                 b[cols] += pw @ y[rows]
-        theta = _gram_solve(g, b, reg, infos, lam) if p else None
-        if theta is None:
-            return solve_qr(w)
-        return None, theta
+        theta = _gram_solve(g, b, bounds, lam) if p else None
+        return solve_qr(w) if theta is None else (None, theta)
 
     step = solve_fast if gram else solve_qr
     w = np.ones(n)
     res, theta = solve_qr(w)  # the plain LSQ start, as reported by `stage1`
+    p, bounds = theta.size, (_bounds(probe, infos) if n else None)
     solved = True  # `res` is the QR solve at the current weights
     r = residuals(theta)
     history: list[dict[str, float]] = []
