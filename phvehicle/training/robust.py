@@ -2,8 +2,11 @@
 
 theta* = argmin (1 / sum w) sum_k w_k (Phi_k theta + fixed_k - a_bar_k)^2 + lambda_FIR ||theta||^2, bounds of
 eq. (42), with w_k = psi(r_k / sigma) / (r_k / sigma) recomputed from the residuals r_k of the previous
-solution and sigma = 1.4826 MAD(r) (a robust noise scale). Every iteration is the blocked-QR BVLS solve of
-`stage1` on rows scaled by sqrt(w_k). Weights (standard 95 %-Gaussian-efficiency constants):
+solution and sigma = 1.4826 MAD(r) (a robust noise scale). Every iteration is the bounded ridge solve of
+`stage1` at weights w_k, by the weighted normal equations (Cholesky + BVLS, the blocked QR when they are
+ill-conditioned); the reported solve is the blocked QR. Each weight function stops when the residuals'
+relative change is at most ACC = 1e-4 (MASS::rlm) or after MAX_ITER iterations. Weights (standard
+95 %-Gaussian-efficiency constants):
 
 - Huber, c = 1.345: w = min(1, c / |u|); bounded influence, never zero.
 - Tukey bisquare, c = 4.685: w = (1 - (u / c)^2)^2 for |u| < c, else 0. Redescending: a deceleration the
