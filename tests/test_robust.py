@@ -163,3 +163,41 @@ def test_irls_stops_early_on_a_well_posed_problem():
     tight = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10, acc=1e-8)
     assert tight.robust["iterations"] > res.robust["iterations"]
     assert abs(tight.values["c0"][0] - res.values["c0"][0]) < 2e-5
+
+
+def test_upper_scale_ignores_negative_contamination():
+    rng = np.random.default_rng(5)
+    r = rng.normal(0.0, 0.1, 20000)
+    assert abs(robust.robust_scale(r, "upper") / 0.1 - 1) < 0.03 and abs(robust.robust_scale(r) / 0.1 - 1) < 0.03
+    r[:5000] -= rng.uniform(0.0, 1.0, 5000)  # a quarter of the samples decelerated by an unlogged brake
+    assert abs(robust.robust_scale(r, "upper") / 0.1 - 1) < 0.15
+    assert robust.robust_scale(r) > 1.4 * 0.1
+
+
+def test_upper_scale_without_a_brake_channel_keeps_the_noise_scale_and_the_road_load():
+    """No brake channel and service braking no channel explains (plateaus of 0.2-1 m/s^2 for 3-8 s with
+    0.5 s ramps, on a quarter of the windows): the upper scale stays at the noise's 0.05 m/s^2 while the
+    MAD grows with the contamination, and c0 is recovered."""
+    spec = spec_from_dict({"residual": {"enabled": False}, "brake": {"enabled": False},
+                           "drive": {"gears": [1, 2, 3, 4, 5, 6]}})
+    truth = random_params(build_vehicle(spec, SCALES), 3)
+    truth["c0"] = np.array([0.15])
+    vm = build_vehicle(spec, SCALES, truth)
+    series, ends = random_series(6000, 3), np.arange(30, 6000)
+    rng = np.random.default_rng(3)
+    target = run_graph(vm, graph_windows(vm, series, ends), float64=True)["a_fir"] + rng.normal(0, 0.05, ends.size)
+    brake, k = np.zeros(ends.size), 0
+    while k < ends.size - 200:
+        k += int(rng.integers(100, 400))
+        n, depth = int(rng.integers(60, 160)), rng.uniform(0.2, 1.0)
+        ramp = np.minimum(1.0, np.minimum(np.arange(n) + 1, n - np.arange(n)) / 10)
+        brake[k:k + n] = -depth * ramp[:max(0, min(n, ends.size - k))]
+        k += n
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    plain = stage1.solve_lsq_blocks(regs, ends, target + brake, vm.params, 3e-5)
+    fits = {s: robust.solve_irls_blocks(regs, ends, target + brake, vm.params, 3e-5, "tukey", block=2000,
+                                        margin=10, scale=s) for s in robust.SCALES}
+    c0 = vm.parameter_values()["c0"][0]
+    assert plain.values["c0"][0] - c0 > 0.05  # least squares books the braking as road load
+    assert abs(fits["upper"].robust["scale_mps2"] / 0.05 - 1) < 0.1 < fits["mad"].robust["scale_mps2"] / 0.05 - 1
+    assert abs(fits["upper"].values["c0"][0] - c0) < 0.01 and fits["upper"].robust["scale_estimator"] == "upper"

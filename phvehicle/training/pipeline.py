@@ -99,13 +99,20 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
         return res.values, res
     if cfg.stage1 in robust.WEIGHTS:
         res = robust.solve_irls_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, cfg.stage1,
-                                       gear, spec.drive.gears, margin=int(round(robust.EVENT_MARGIN_S / prep.drive.dt)))
+                                       gear, spec.drive.gears, margin=int(round(robust.EVENT_MARGIN_S / prep.drive.dt)),
+                                       scale=robust_scale_side(spec))
         return res.values, res
     vm = build_vehicle(spec, prep.scales, seed=cfg.seed)
     names = load_runs(vm.modely, series, ends, max(vm.windows.values()), "s1_")
     stage1.solve_gradient(vm, names, cfg, progress)
     values = {n: v for n, v in vm.parameter_values().items() if n in infos}
     return values, None
+
+
+def robust_scale_side(spec: ModelSpec) -> str:
+    """The robust stage 1's noise scale: without a brake channel every unexplained braking event is a
+    negative residual, so the scale comes from the positive residuals ("upper"); otherwise the MAD."""
+    return "mad" if spec.brake.enabled else "upper"
 
 
 def _uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig, vm_template: VehicleModel,

@@ -2,7 +2,8 @@
 
 theta* = argmin (1 / sum w) sum_k w_k (Phi_k theta + fixed_k - a_bar_k)^2 + lambda_FIR ||theta||^2, bounds of
 eq. (42), with w_k = psi(r_k / sigma) / (r_k / sigma) recomputed from the residuals r_k of the previous
-solution and sigma = 1.4826 MAD(r) (a robust noise scale). Every iteration is the bounded ridge solve of
+solution and sigma a robust noise scale: 1.4826 MAD(r), or, for a drive without a brake channel, 1.4826
+median(r_k | r_k > 0), from the side unlogged braking cannot reach (`robust_scale`). Every iteration is the bounded ridge solve of
 `stage1` at weights w_k, by the weighted normal equations (Cholesky + BVLS, the blocked QR when they are
 ill-conditioned); the reported solve is the blocked QR. Each weight function stops when the residuals'
 relative change is at most ACC = 1e-4 (MASS::rlm) or after MAX_ITER iterations. Weights (standard
@@ -57,10 +58,23 @@ def weight(kind: str, u: np.ndarray) -> np.ndarray:
     return np.where(a < c, (1.0 - (u / c) ** 2) ** 2, 0.0)
 
 
-def robust_scale(r: np.ndarray) -> float:
-    """sigma = 1.4826 median |r - median r|, floored so that a perfect fit keeps finite weights."""
-    mad = float(np.median(np.abs(r - np.median(r)))) if r.size else 0.0
-    return max(MAD_TO_SIGMA * mad, 1e-9)
+SCALES = ("mad", "upper")
+
+
+def robust_scale(r: np.ndarray, side: str = "mad") -> float:
+    """The noise scale of the residuals r, floored so that a perfect fit keeps finite weights.
+
+    "mad": sigma = 1.4826 median |r - median r|. "upper": sigma = 1.4826 median(r_k | r_k > 0), the
+    half of the residuals an unlogged brake cannot reach. Both are consistent for Gaussian noise
+    centred at 0; under contamination on the negative side only (decelerations no channel explains)
+    the MAD grows with the contamination and widens the bisquare's rejection bound c sigma, the upper
+    scale does not."""
+    if side == "upper":
+        pos = r[r > 0]
+        spread = float(np.median(pos)) if pos.size else 0.0
+    else:
+        spread = float(np.median(np.abs(r - np.median(r)))) if r.size else 0.0
+    return max(MAD_TO_SIGMA * spread, 1e-9)
 
 
 def event_mask(ends: np.ndarray, flagged: np.ndarray, margin: int, min_run: int = 1) -> np.ndarray:
@@ -123,11 +137,12 @@ def _gram_solve(gram: np.ndarray, rhs: np.ndarray, bounds: tuple[np.ndarray, np.
 def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
                       infos: dict[str, ParamInfo], lam: float, kind: str, gear_at_ends: np.ndarray | None = None,
                       gears: tuple[int, ...] = (), block: int = BLOCK, margin: int = 0, acc: float = ACC,
-                      gram: bool = True) -> Stage1Result:
+                      gram: bool = True, scale: str = "mad") -> Stage1Result:
     """Eq. (41)-(42) with robust weights (`kind` in WEIGHTS); `Stage1Result.weights` holds the final w_k
     per window (in `ends` order), `robust` the scale, the iterations and how many windows were downweighted.
     With Tukey weights and `margin` > 0 (window ends; the pipeline passes EVENT_MARGIN_S), the windows within
-    `margin` of a downweighted run get weight 0 too, and the solve is repeated once.
+    `margin` of a downweighted run get weight 0 too, and the solve is repeated once. `scale` is the
+    noise scale's estimator (`robust_scale`): "upper" for a drive whose braking is not logged.
 
     Each weight function iterates until the residuals' relative change ||r_i - r_(i-1)|| / ||r_(i-1)|| is
     at most `acc` (MASS::rlm's rule, default ACC) or MAX_ITER times. With `gram` the iterations solve the
@@ -137,6 +152,8 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
     throughout, the reference. Regressors are kept in memory below CACHE_BYTES, rebuilt above it."""
     if kind not in WEIGHTS:
         raise ValueError(f"robust stage 1: weight must be one of {WEIGHTS}, got {kind!r}")
+    if scale not in SCALES:
+        raise ValueError(f"robust stage 1: scale must be one of {SCALES}, got {scale!r}")
     n = len(ends)
     chunks = [slice(lo, lo + block) for lo in range(0, max(n, 1), block)]
     probe = regressors(ends[:1]) if n else None
@@ -210,7 +227,7 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
     for stage in (["huber"] if kind == "huber" else ["huber", "tukey"]):
         per_stage[stage], done = 0, False
         for _ in range(MAX_ITER):
-            sigma = robust_scale(r)
+            sigma = robust_scale(r, scale)
             w_new = weight(stage, r / sigma)
             if not w_new.sum() > 0:
                 break
@@ -239,7 +256,8 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
     res.weights = w
     res.rmse_fit = float(np.sqrt(np.mean(r ** 2))) if n else 0.0
     res.robust = {
-        "weight": kind, "tuning_constant": TUNING[kind], "scale_mps2": robust_scale(r),
+        "weight": kind, "tuning_constant": TUNING[kind], "scale_estimator": scale,
+        "scale_mps2": robust_scale(r, scale),
         "iterations": len(history), "iterations_per_stage": per_stage, "converged": converged,
         "stop_rule": f"relative residual change <= {acc:g} (MASS::rlm), at most {MAX_ITER} per weight function",
         "last_residual_change": history[-1]["residual_change"] if history else 0.0,
