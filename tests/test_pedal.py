@@ -154,3 +154,45 @@ def test_race_car_log_gets_a_pedal_map_that_lowers_the_backbone_error():
         a_fir = run_graph(vm, graph_windows(vm, s.series, s.ends.val))["a_fir"]
         rmse[on] = float(np.sqrt(np.mean((a_fir - s.series["acc"][s.ends.val]) ** 2)))
     assert rmse[True] < 0.97 * rmse[False], rmse
+
+
+def test_a_pedal_run_predicts_evaluates_and_exports_with_the_logged_inputs_only(tmp_path, capsys):
+    """fit -> predict -> evaluate -> export on a pedal drive (ramps + hyperbola): the run stores its knots, the
+    forces sum to the balance, and the standalone module and the fused evaluator take only the logged windows
+    (the ramps and the hyperbola are computed inside them) and agree with the run's graph."""
+    import json
+
+    import torch
+
+    from phvehicle.cli import main
+    from phvehicle.models import export, fused
+    from phvehicle.models.evaluate import graph_windows, run_graph
+    from phvehicle.report.apply import _prepared
+    from phvehicle.report.loadrun import load_run
+
+    data = _pedal_drive(tmp_path / "drive.csv", 4.0, 5, "throttle(%)")
+    cols = "time=time,vel=vel,trq=throttle(%),acc=acc,brk=none,gear=none,alt=none"
+    run = tmp_path / "run"
+    assert main(["fit", str(data), "--columns", cols, "--out", str(run), "--bootstrap", "0", "--no-blackbox",
+                 "--stage1", "lsq"]) == 0
+    stored = (run / "model" / "spec.toml").read_text()
+    assert "pedal_map = true" in stored and "pedal_power = true" in stored and "pedal_knots = [" in stored
+    assert json.loads((run / "metrics.json").read_text())["parameters"]["pedal_knots"]
+    out = tmp_path / "pred.csv"
+    assert main(["predict", str(run), str(data), "--columns", cols, "--out", str(out)]) == 0
+    p = pd.read_csv(out)
+    mass = json.loads((run / "model" / "state.json").read_text())["mass_kg"]
+    np.testing.assert_allclose(p.F_drive_N - p.F_road_N + p.F_residual_N, mass * p.a_hat, atol=0.05)
+    capsys.readouterr()
+    assert main(["evaluate", str(run), str(data), "--columns", cols, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rmse"]["proposed"] < 0.2
+
+    loaded = load_run(run)
+    prep, ends = _prepared(loaded, load_drive(data, _columns("throttle(%)")))
+    w = graph_windows(loaded.model, prep.series(), ends)
+    inputs = {k: v for k, v in w.items() if k != "acc"}
+    assert set(inputs) == {"vel", "trq", "gear"}
+    ref = run_graph(loaded.model, w)["a_hat"]
+    module = export.load_standalone(export.export_torch(loaded.model, tmp_path / "torch"))
+    np.testing.assert_allclose(export.call_standalone(module, inputs)["a_hat"], ref, atol=5e-6)
+    np.testing.assert_allclose(fused.fused_model(loaded.model, torch.float32).predict_a_hat(inputs), ref, atol=1e-5)
