@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from phvehicle.datasets.io import load_drive, parse_column_map  # noqa: E402
 from phvehicle.datasets.windows import make_windows  # noqa: E402
-from phvehicle.models.channels import pedal_hyperbola, pedal_ramps  # noqa: E402
+from phvehicle.models.inputmaps import pedal_hyperbola, pedal_ramps  # noqa: E402
 from phvehicle.models.spec import spec_from_dict  # noqa: E402
 from phvehicle.training import pipeline  # noqa: E402
 from phvehicle.training.config import TrainConfig  # noqa: E402

@@ -125,18 +125,6 @@ def drive_channel(ctx: GraphInputs) -> Channel:
     return Channel("drive", stream, params, inputs, "gear-scheduled FIR of the driveline command" + "".join(more))
 
 
-def pedal_ramps(command: np.ndarray, knots: tuple[float, ...]) -> list[np.ndarray]:
-    """max(T - kappa_j, 0) for every knot, the numpy twin of the graph's pedal-map windows (regressors, fused)."""
-    x = np.asarray(command, dtype=np.float64)
-    return [np.maximum(x - float(np.float32(k)), 0.0) for k in knots]
-
-
-def pedal_hyperbola(command: np.ndarray, v: np.ndarray, knee_mps: float) -> np.ndarray:
-    """T v_k / max(v, v_k) per tap, the numpy twin of the graph's traction-hyperbola window."""
-    k = float(np.float32(knee_mps))
-    return np.asarray(command, dtype=np.float64) * k / np.maximum(np.asarray(v, dtype=np.float64), k)
-
-
 def _kernels(ctx: GraphInputs, names: list[str]) -> Any:
     """LocalModel input function: one n_h-tap FIR per gear center, named `names[center]`."""
     n_h = ctx.spec.n_h
@@ -177,11 +165,6 @@ def brake_input(ctx: GraphInputs) -> Any:
             x = x * (nn.Relu(u) - nn.Relu(u - 1.0))
         ctx.memo["brake_input"] = x
     return ctx.memo["brake_input"]
-
-
-def motion_gate(v: np.ndarray, gate_speed_mps: float) -> np.ndarray:
-    """gamma(v) = clip(v / v_g, 0, 1), the numpy twin of the graph's gate (regressors, fused evaluator)."""
-    return np.clip(np.asarray(v, dtype=np.float64) / gate_speed_mps, 0.0, 1.0)
 
 
 def brake_channel(ctx: GraphInputs) -> Channel:

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from phvehicle.models.export import BATCH, ExportError, _inference, _one_line, _publish, _staging, onnx_input_order, output_names
+from phvehicle.models.inputmaps import motion_gate, pedal_hyperbola, pedal_ramps
 
 if TYPE_CHECKING:
     from phvehicle.models.vehicle import VehicleModel
@@ -421,7 +422,7 @@ def gate_brake_window(gate: Mapping[str, Any], windows: Mapping[str, np.ndarray]
     if v.ndim != 3 or v.shape[1] < taps or b.ndim != 3 or b.shape[1] != taps:
         raise ExportError(f"fused evaluator: the gated brake needs '{name}' [batch, {taps}, 1] and "
                           f"'{gate['speed']}' with at least {taps} samples")
-    gated = b * np.clip(v[:, -taps:, :] / float(gate["speed_mps"]), 0.0, 1.0)
+    gated = b * motion_gate(v[:, -taps:, :], float(gate["speed_mps"]))
     out[name] = gated.astype(np.asarray(windows[name]).dtype, copy=False)  # the caller's precision
     return out
 
@@ -446,16 +447,15 @@ def pedal_map_windows(pedal: Mapping[str, Any], windows: Mapping[str, np.ndarray
     t = np.asarray(out[name])
     if t.ndim != 3 or t.shape[1] < taps:
         raise ExportError(f"fused evaluator: the pedal map needs '{name}' with at least {taps} samples")
-    x = t[:, -taps:, :].astype(np.float64)
-    for ramp, knot in zip(pedal["names"], pedal["knots"]):
-        out[ramp] = np.maximum(x - float(np.float32(knot)), 0.0).astype(t.dtype, copy=False)
+    x = t[:, -taps:, :]
+    for ramp, window in zip(pedal["names"], pedal_ramps(x, tuple(pedal["knots"]))):
+        out[ramp] = window.astype(t.dtype, copy=False)
     hyp = pedal.get("hyperbola")
     if hyp:  # T v_k / max(v, v_k) with the speed of each tap
         if hyp["speed"] not in out or np.shape(out[hyp["speed"]])[1] < taps:
             raise ExportError(f"fused evaluator: the pedal map needs '{hyp['speed']}' with at least {taps} samples")
-        v = np.asarray(out[hyp["speed"]], dtype=np.float64)[:, -taps:, :]
-        knee = float(np.float32(hyp["knee_mps"]))
-        out[hyp["name"]] = (x * knee / np.maximum(v, knee)).astype(t.dtype, copy=False)
+        v = np.asarray(out[hyp["speed"]])[:, -taps:, :]
+        out[hyp["name"]] = pedal_hyperbola(x, v, float(hyp["knee_mps"])).astype(t.dtype, copy=False)
     return out
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from phvehicle.datasets.preprocessing import REGEN_INPUT
 from phvehicle.models import channels as ch
+from phvehicle.models.inputmaps import motion_gate, pedal_hyperbola, pedal_ramps
 from phvehicle.models.spec import BrakeSpec, DriveSpec, GradeSpec, ModelSpec, ResidualSpec, RoadSpec
 
 ROAD_POWER = {"c0": 0, "c1": 1, "c2": 2}
@@ -188,13 +189,13 @@ def _drive_regressors(spec, w, scales):
 
 def _drive_extensions(spec: ModelSpec, w: Mapping[str, np.ndarray]) -> list[tuple[str, np.ndarray]]:
     """(kernel prefix, raw window [N, n_h]) of each extension of eq. (29): regeneration min(T, 0), the pedal
-    map's ramps max(T - kappa_j, 0) (`channels.pedal_ramps`)."""
+    map's ramps max(T - kappa_j, 0) (`inputmaps.pedal_ramps`)."""
     out = [("wr", w[REGEN_INPUT][:, :, 0])] if spec.drive.regen else []
     if spec.drive.pedal_map:
-        ramps = ch.pedal_ramps(w[spec.drive.input][:, :, 0], spec.drive.pedal_knots)
+        ramps = pedal_ramps(w[spec.drive.input][:, :, 0], spec.drive.pedal_knots)
         out += [(f"wp{j}", r) for j, r in enumerate(ramps, start=1)]
         if spec.drive.pedal_power:
-            out.append(("wh", ch.pedal_hyperbola(w[spec.drive.input][:, :, 0], w["vel"][:, :, 0], spec.drive.pedal_knee_mps)))
+            out.append(("wh", pedal_hyperbola(w[spec.drive.input][:, :, 0], w["vel"][:, :, 0], spec.drive.pedal_knee_mps)))
     return out
 
 
@@ -276,7 +277,7 @@ def _brake_windows(spec: ModelSpec) -> dict[str, int]:
 def _brake_regressors(spec, w, scales):
     b = w[spec.brake.input][:, :, 0] / scales["brk_scale"]
     if spec.brake.motion_gate:
-        b = b * ch.motion_gate(w["vel"][:, -spec.n_h:, 0], spec.brake.gate_speed_mps)
+        b = b * motion_gate(w["vel"][:, -spec.n_h:, 0], spec.brake.gate_speed_mps)
     return [("wb", b)], None
 
 

@@ -193,11 +193,11 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
         return r
 
     def solve_qr(w: np.ndarray) -> tuple[Stage1Result, np.ndarray]:
-        scale = np.sqrt(w / max(float(w.sum()), 1e-300))
+        row_scale = np.sqrt(w / max(float(w.sum()), 1e-300))
         r_aug, reg = None, None
         for i, sl in enumerate(chunks):
             reg = phi(i)
-            r_aug = _fold(r_aug, reg.phi, target[sl] - reg.fixed, scale[sl])
+            r_aug = _fold(r_aug, reg.phi, target[sl] - reg.fixed, row_scale[sl])
         res = _solve_reduced(r_aug, reg, n, infos, lam, gear_at_ends, gears)
         return res, reg.pack(res.values)
 
