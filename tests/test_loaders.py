@@ -528,6 +528,18 @@ def test_brake_rounding_noise_is_clipped(tmp_path: Path) -> None:
     assert load_drive(write(tmp_path, df)).frame["brk"].min() == 0.0
 
 
+def test_brake_zero_noise_is_clipped_with_a_note(tmp_path: Path) -> None:
+    """A pressure sensor's zero error around a released brake: within 2 % of the largest value (12.5)."""
+    df = generic()
+    df.loc[[150, 151], "brk"] = [-0.2, -0.05]
+    drive = load_drive(write(tmp_path, df))
+    assert drive.frame["brk"].min() == 0.0
+    note = next(n for n in drive.notes if "small negative brake" in n)
+    assert "'brk'" in note and f"2 row(s), first at line(s) {line(150)}" in note and "-0.25" in note
+    df.loc[150, "brk"] = -0.3  # outside the band
+    expect_error(write(tmp_path, df), "brk", 150, r"beyond the zero noise band -0.25")
+
+
 def test_large_acceleration_is_a_note_not_an_error(tmp_path: Path) -> None:
     df = generic()
     df.loc[[0, 1, 2], "acc"] = [20.0, 40.0, -16.0]

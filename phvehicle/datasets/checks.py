@@ -38,6 +38,10 @@ UNIT_BANDS = (  # slope band -> column, diagnosis (a slope near 1 is consistent)
     (0.2, 0.75, "time", "the time column runs too fast for vel and acc: check its unit or clock (or is acc in ft/s^2?)"),
 )
 GEAR_INTEGER_TOL = 1e-6
+# A released brake's pressure transducer reads 0 within its zero error. Pressure instruments are specified
+# by accuracy class in % of span (EN 837-1: 0.1-4; 1-2.5 for the common industrial and vehicle sensors),
+# and a log's largest value is below the span, so 2 % of it is inside that band (assumed, not measured).
+BRAKE_ZERO_NOISE = 0.02
 
 
 @dataclass
@@ -93,7 +97,7 @@ def check_values(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) ->
     if "gear" in values:
         _check_gear(values["gear"], rows)
     if "brk" in values:
-        _check_brake(values, rows)
+        _check_brake(values, rows, notes)
     _check_magnitudes(values, rows)
     big = np.abs(values["acc"]) > ACC_TRANSIENT
     if big.any():
@@ -163,16 +167,27 @@ def _check_gear(gear: np.ndarray, rows: Rows) -> None:
         )
 
 
-def _check_brake(values: dict[str, np.ndarray], rows: Rows) -> None:
+def _check_brake(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) -> None:
+    """A released brake reads 0 up to the sensor's zero error: small negative values are that noise and are
+    clipped to 0 (noted beyond float rounding); below -BRAKE_ZERO_NOISE x the largest brake value they are refused."""
     brk = values["brk"]
-    tol = max(1e-6 * float(np.abs(brk).max()), 1e-9)
+    top = float(brk.max()) if brk.size else 0.0
+    rounding = max(1e-6 * float(np.abs(brk).max()), 1e-9)
+    tol = max(BRAKE_ZERO_NOISE * top, rounding)
     negative = brk < -tol
     if negative.any():
         raise DataError(
             f"{rows.source}: column 'brk': negative brake command in {rows.lines(negative)}, "
-            f"min {brk.min():.4g}; the brake signal must be >= 0"
+            f"min {brk.min():.4g}, beyond the zero noise band -{tol:.4g} ({BRAKE_ZERO_NOISE:.0%} of the largest "
+            f"value {top:.4g}); the brake signal must be >= 0"
         )
-    values["brk"] = np.maximum(brk, 0.0)  # rounding noise within the tolerance
+    noise = brk < -rounding
+    if noise.any():
+        notes.append(
+            f"{rows.source}: column 'brk': clipped small negative brake (>= -{tol:.4g}, "
+            f"{BRAKE_ZERO_NOISE:.0%} of the largest value: the sensor's zero error) to 0 in {rows.lines(noise)}"
+        )
+    values["brk"] = np.maximum(brk, 0.0)
 
 
 def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) -> None:
