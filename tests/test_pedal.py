@@ -76,6 +76,12 @@ def test_pedal_auto_follows_the_command_unit(pedal_drive, tmp_path):
         path = tmp_path / f"{header[:6]}.csv"
         pd.DataFrame({"time": frame["time"], "vel": frame["vel"], header: frame["trq"], "acc": frame["acc"]}).to_csv(path, index=False)
         assert pedal_auto(load_drive(path, _columns(header)), t) == (False, None)
+    for header, on in (("Throttle Position", True), ("APP_sensor", True), ("accel_pedal", True),
+                       ("engine_torque", False), ("Throttle Position [Nm]", False)):  # no unit: the name decides
+        path = tmp_path / "named.csv"
+        pd.DataFrame({"time": frame["time"], "vel": frame["vel"], header: frame["trq"], "acc": frame["acc"]}).to_csv(path, index=False)
+        assert pedal_auto(load_drive(path, _columns(header)), t)[0] is on, header
+    path = tmp_path / "torque.csv"
     stated = load_drive(path, parse_column_map("time=time,vel=vel,trq=torque:%,acc=acc,brk=none,gear=none,alt=none"))
     assert pedal_auto(stated, t)[0]  # `--columns trq=<column>:%` states it
     res = resolve_spec(load_spec(), pedal_drive)

@@ -19,6 +19,7 @@ The run stores the resolved spec, so `evaluate`, `predict` and `export` rebuild 
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -135,6 +136,9 @@ def regen_auto(drive: Drive, drive_t: Any) -> tuple[bool, str | None]:
 
 
 PEDAL_UNITS = frozenset({"%", "pct", "percent"})  # a pedal or throttle position, not a force or a torque
+# Words of a command column's name that mean a pedal position when the log gives no unit (OBD-II PIDs
+# 0x11 "throttle position" and 0x49-0x4B "accelerator pedal position", TPS/APP in ECU channel lists).
+PEDAL_NAME_WORDS = frozenset({"throttle", "pedal", "accelerator", "tps", "app", "gas"})
 PEDAL_KNOT_FRACTIONS = (1 / 3, 2 / 3)  # knots of the linear spline, as fractions of the training range
 
 
@@ -144,17 +148,30 @@ def command_unit(drive: Drive, column: str) -> str:
     return next(iter(units)) if len(units) == 1 else ""
 
 
+def _names_a_pedal(drive: Drive, column: str) -> str | None:
+    """The file column name of `column` when one of its words is in PEDAL_NAME_WORDS, else None."""
+    for c in drive.conversions:
+        if c.column == column and PEDAL_NAME_WORDS & set(re.split(r"[^a-z]+", c.file_column.casefold())):
+            return c.file_column
+    return None
+
+
 def pedal_auto(drive: Drive, drive_t: Any) -> tuple[bool, str | None]:
     """`[drive] pedal_map = "auto"`: a nonlinear static map (ramp kernels) when the driveline command is a
-    pedal position, i.e. its unit is % (`throttle_ped_cmd(%)`, `--columns trq=Throttle:%`). An engine's
-    wheel force is a nonlinear function of the pedal (part-load map, torque curve); a torque command (N m,
-    or no unit: the data contract's torque) is a force up to the gear ratio and stays linear."""
+    pedal position: its unit is % (`throttle_ped_cmd(%)`, `--columns trq=Throttle:%`), or it has no unit and
+    its name says so (`Throttle Position`, `APP`: PEDAL_NAME_WORDS). An engine's wheel force is a nonlinear
+    function of the pedal (part-load map, torque curve); a torque command (N m, or no unit and no pedal
+    name: the data contract's torque) is a force up to the gear ratio and stays linear."""
     if not (drive_t.enabled and drive.has(drive_t.input)):
         return False, None
     unit = command_unit(drive, drive_t.input)
-    if unit.strip().casefold() not in PEDAL_UNITS:
+    if unit.strip().casefold() in PEDAL_UNITS:
+        what = unit
+    elif not unit.strip() and (name := _names_a_pedal(drive, drive_t.input)) is not None:
+        what = f"no unit, and the column name {name!r} names a pedal"
+    else:
         return False, None
-    return True, (f"the driveline command is a pedal position ({unit}): the drive adds ramp kernels on max(T - kappa_j, 0) "
+    return True, (f"the driveline command is a pedal position ({what}): the drive adds ramp kernels on max(T - kappa_j, 0) "
                   f"per gear, a linear spline of the pedal-to-force map (docs/model.md, [drive] pedal_map)")
 
 
