@@ -1,20 +1,137 @@
-"""A file's clock: strictly increasing time, its rate, gaps that start segments, and the move onto the 20 Hz grid.
+"""A file's clock: text time stamps read as seconds, strictly increasing time, its rate, gaps that start segments,
+and the move onto the 20 Hz grid.
 
-The rules are in `docs/data.md`, "Rates"; resampling is `resample.resample_segment`.
+The rules are in `docs/data.md`, "Rates" and "File format"; resampling is `resample.resample_segment`.
 """
 
 from __future__ import annotations
 
+import re
+import warnings
+
 import numpy as np
+import pandas as pd
+from pandas.tseries.api import guess_datetime_format
 
 from .checks import Rows
 from .resample import resample_segment
-from .schema import DT, MAX_RATE_HZ, MIN_RATE_HZ, RATE_TOLERANCE, SAMPLE_RATE_HZ, DataError
+from .schema import DT, MAX_RATE_HZ, MIN_RATE_HZ, RATE_TOLERANCE, SAMPLE_RATE_HZ, DataError, first_rows
 
 GAP_FACTOR = 1.5  # a time step longer than GAP_FACTOR x the median step misses samples (bridged by interpolation)
 SEGMENT_GAP_FACTOR = 4.0  # a step longer than this x the median step (3 or more missing samples) starts a segment
 JITTER_TOLERANCE = 0.1  # a 20 Hz log whose steps all lie within dt (1 +- this) is used as is
 EPOCH_S = 1e8  # a time column starting beyond this many seconds (about 3 years) is absolute epoch time
+DAY_S = 86400.0
+# text time stamps (a ',' decimal mark is read as '.' first; ISO 8601 allows both)
+_ZONE = r"(?:Z|[+-]\d{2}(?::?\d{2})?)"
+ISO_STAMP = re.compile(rf"\d{{4}}-\d{{2}}-\d{{2}}[T ]\d{{2}}:\d{{2}}(?::\d{{2}}(?:\.\d+)?)?\s*{_ZONE}?")
+ISO_ZONE = re.compile(rf"\d\s*{_ZONE}$")  # an ISO stamp that ends in a UTC offset or Z
+TIME_OF_DAY = re.compile(r"\d{1,2}:\d{2}:\d{2}(?:\.\d+)?")
+ACCEPTED_STAMPS = ("ISO 8601 ('2023-08-15T14:32:01.123Z', '2023-08-15 14:32:01.123+02:00', '2023-08-15 14:32:01.123'), "
+                   "time of day ('14:32:01.123') or a date-time whose format pandas infers unambiguously "
+                   "('15-Aug-2023 14:32:01.123')")
+
+
+def stamp_format(value: str) -> str | None:
+    """The kind of a text time stamp: 'iso', 'time of day', an inferred strptime format, or None (not a stamp)."""
+    value = value.strip().replace(",", ".")
+    if ISO_STAMP.fullmatch(value):
+        return "iso"
+    if TIME_OF_DAY.fullmatch(value):
+        return "time of day"
+    try:
+        float(value)
+        return None
+    except ValueError:
+        pass
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fmt, dayfirst = guess_datetime_format(value), guess_datetime_format(value, dayfirst=True)
+    if fmt is None or "%H" not in fmt:
+        return None
+    if fmt != dayfirst:
+        raise _Ambiguous(fmt, dayfirst)
+    return fmt
+
+
+class _Ambiguous(ValueError):
+    pass
+
+
+def parse_stamps(text: pd.Series, present: np.ndarray, where: str, offset: int, notes: list[str]) -> np.ndarray:
+    """Text time stamps -> seconds from the first sample (NaN where `present` is False).
+
+    The format is inferred once from the first stamp and then applied to every row with `pandas.to_datetime`
+    (`format="ISO8601"` or the inferred strptime format), so a row in another format is an error, never a
+    silent guess. ISO stamps with a UTC offset are converted to UTC; a column mixing stamps with and without
+    an offset is refused. A time of day that steps back by more than 12 h has passed midnight: a day is added.
+    `offset` is the CSV line of row 0.
+    """
+    text = text.str.replace(",", ".", regex=False)
+    first_row = int(np.argmax(present))
+    first = str(text.iloc[first_row])
+    try:
+        kind = stamp_format(first)
+    except _Ambiguous as exc:
+        raise DataError(
+            f"{where}: text time stamp {first!r} at line {first_row + offset} is ambiguous (day-first "
+            f"{exc.args[1]} or month-first {exc.args[0]}); write ISO 8601 stamps, e.g. '2023-08-15T14:32:01.123'"
+        ) from None
+    if kind is None:
+        raise DataError(f"{where}: text time stamp {first!r} at line {first_row + offset} is in no recognised "
+                        f"format; accepted: numbers (seconds, or a stated unit), {ACCEPTED_STAMPS}")
+    valid = np.zeros(present.size, dtype=bool)
+    if kind == "iso":
+        valid[present] = text[present].str.fullmatch(ISO_STAMP.pattern).to_numpy(dtype=bool)
+        zoned = np.zeros(present.size, dtype=bool)
+        zoned[present] = text[present].str.contains(ISO_ZONE.pattern, regex=True).to_numpy(dtype=bool)
+        mixed = present & valid & (zoned != zoned[first_row])
+        if mixed.any():
+            with_zone = "with" if zoned[first_row] else "without"
+            raise DataError(
+                f"{where}: ISO 8601 time stamps {with_zone} a UTC offset from line {first_row + offset}, but "
+                f"{first_rows(mixed, offset=offset)} {'lack' if zoned[first_row] else 'have'} one; first such "
+                f"value {str(text[mixed].iloc[0])!r}; write every stamp in one time zone"
+            )
+        stamps = pd.to_datetime(text.where(present & valid), format="ISO8601", utc=True, errors="coerce")
+        what = ("ISO 8601 date-times with UTC offsets, converted to UTC" if zoned[first_row]
+                else "ISO 8601 date-times without a time zone (a daylight-saving change would show as a 1 h step)")
+    elif kind == "time of day":
+        valid[present] = text[present].str.fullmatch(TIME_OF_DAY.pattern).to_numpy(dtype=bool)
+        stamps = pd.to_datetime("1970-01-01 " + text.where(present & valid), format="ISO8601", errors="coerce")
+        what = "time of day (hh:mm:ss)"
+    else:
+        valid[:] = present
+        stamps = pd.to_datetime(text.where(present), format=kind, errors="coerce")
+        what = f"date-times in the inferred format {kind}"
+    parsed = ~stamps.isna().to_numpy(dtype=bool)
+    bad = present & ~(valid & parsed)
+    if bad.any():
+        raise DataError(
+            f"{where}: text time stamps: {first_rows(bad, offset=offset)} do not match the first stamp's format "
+            f"({what}, first {first!r}); first bad value {str(text[bad].iloc[0])!r}"
+        )
+    seconds = (stamps - stamps.iloc[first_row]).dt.total_seconds().to_numpy(dtype=np.float64, na_value=np.nan)
+    wrapped = ""
+    if kind == "time of day":
+        seconds, wraps = _unwrap_midnight(seconds, present)
+        if wraps.any():
+            wrapped = f", passing midnight at {first_rows(wraps, offset=offset)} (a day added each time)"
+    notes.append(f"{where}: text time stamps read as {what}, from {first!r}; seconds from the first sample "
+                 f"(span {np.nanmax(seconds):.6g} s){wrapped}")
+    return seconds
+
+
+def _unwrap_midnight(seconds: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Add a day after every backward step of more than half a day (a clock of day passing midnight)."""
+    idx = np.flatnonzero(present)
+    step = np.diff(seconds[idx])
+    wrap = step < -DAY_S / 2
+    out = seconds.copy()
+    out[idx[1:]] += DAY_S * np.cumsum(wrap)
+    wraps = np.zeros(seconds.size, dtype=bool)
+    wraps[idx[1:][wrap]] = True
+    return out, wraps
 
 
 def check_time(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows,

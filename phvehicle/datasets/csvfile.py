@@ -1,39 +1,77 @@
 """Read one CSV file's text: find the header line, the delimiter and the decimal mark, read the numbers.
 
-Nothing here judges values: `checks.py` and `clock.py` do that on the arrays `to_numeric` returns.
+Loggers write more than a header: a metadata preamble before it (MoTeC, AiM: `"Venue","Putnam"`), a units
+row under it (`"s","km/h",...`), blank lines before the data. `sniff` finds the header and the first data
+line (docs/data.md, "File format"). Nothing here judges values: `checks.py` and `clock.py` do that on the
+arrays `to_numeric` returns.
 """
 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+import itertools
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from . import units
+from .clock import parse_stamps, stamp_format
 from .columns import label
 from .schema import DataError, first_rows
 
 _DELIMITERS = (",", ";", "\t")
 NAN_TOKENS = frozenset({"", "nan", "+nan", "-nan", "na", "n/a", "#n/a", "null", "none", "nat"})
 ENCODINGS = ("utf-8-sig", "latin-1")  # latin-1 decodes any byte string: the last resort
+HEAD_LINES = 2000  # a preamble and header are looked for in this many first lines
+BLOCK = 3  # the data starts at a data line followed by this many more (blank lines between them allowed)
+MAX_UNIT_CHARS = 16  # an entry of a units row is short ('km/h', 'm/s/s', '1/min')
+# units of logger channels that pass through (commands, temperatures, ...): they mark a units row too
+OTHER_UNITS = frozenset({"%", "rpm", "1/min", "nm", "n.m", "n m", "kpa", "mpa", "pa", "bar", "mbar", "psi", "deg",
+                         "°", "°c", "degc", "°f", "v", "mv", "a", "hz", "n", "kn", "kw", "w", "l", "l/h", "lambda",
+                         "rad", "rad/s", "deg/s", "°/s", "kg", "mm", "cm", "bit", "raw", "user"})
+# a units-row entry naming a clock format, not a unit ('hh:mm:ss.sss', 'UTC'): the column keeps its name
+_CLOCK_UNIT = re.compile(r"(?i)utc|gmt|local(?:\s*time)?|[hmsdy]{1,4}(?:[:./ -][hmsdy]{1,4})+(?:\.s+)?")
+_STAMP_FIELD = re.compile(r"(?:\d{4}-\d{2}-\d{2}[T ])?\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*(?:Z|[+-]\d{2}(?::?\d{2})?)?"
+                          r"|\d{1,4}[-/.][A-Za-z0-9]{2,9}[-/.]\d{2,4}[ T]\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?")
 
 
 @dataclass(frozen=True)
 class Header:
-    names: list[str]  # as written in the file (whitespace stripped)
-    skip: int  # physical lines up to and including the header line
+    names: list[str]  # as written in the file (whitespace stripped), with a units row's unit appended
+    skip: int  # physical lines before the first data row (the header, a units row, blank lines after them)
     sep: str
     decimal: str
+    line: int = 0  # physical line of the header (0: same as `skip`)
+    conflicts: dict[int, str] = field(default_factory=dict)  # position -> message: header and units row disagree
+    notes: tuple[str, ...] = ()
+
+    @property
+    def header_line(self) -> int:
+        return self.line or self.skip
 
 
 def sniff(path: Path, encoding: str) -> Header:
-    """Find the header line, the delimiter and the decimal mark.
+    """Find the header line, the delimiter, the decimal mark and the first data line.
 
     Leading blank lines are skipped. Lines starting with `#` before the data are comments, except the
     last one when the next line already holds numbers: then it is the header (`# time(s),x(m),...`).
+    When the line after the first header candidate holds no data, a preamble or a units row is looked for
+    (`_find_header`).
     """
+    header, after, hashed = _first_line_header(path, encoding)
+    if hashed:
+        return header
+    following = next((s for s in after if s.strip(" \t\r\n")), None)
+    if following is None or _kind(_fields(following, header.sep), header.sep) in ("data", "empty"):
+        return header
+    return _find_header(path, encoding, header) or header
+
+
+def _first_line_header(path: Path, encoding: str) -> tuple[Header, list[str], bool]:
+    """The first non-comment line as the header, the 20 lines after it, and whether it was a `#` line."""
     with open(path, encoding=encoding, newline="") as fh:
         skip, line, comment = 0, "", None
         while True:
@@ -51,7 +89,8 @@ def sniff(path: Path, encoding: str) -> Header:
         if not line and comment is None:
             raise DataError(f"{path}: empty file (no header line, no data)")
         sample = [fh.readline() for _ in range(20)]
-        if comment is not None and (not line or _looks_numeric(line)):
+        hashed = comment is not None and (not line or _looks_numeric(line))
+        if hashed:
             if line:
                 sample = [line, *sample]
             skip, line = comment[0], comment[1]
@@ -62,18 +101,176 @@ def sniff(path: Path, encoding: str) -> Header:
     sep = max(_DELIMITERS, key=line.count)
     names = [n.strip() for n in next(csv.reader([line], delimiter=sep))]
     decimal = "," if sep != "," and any("," in s for s in sample) else "."
-    return Header(names, skip, sep, decimal)
+    return Header(names, skip, sep, decimal), sample, hashed
+
+
+def _find_header(path: Path, encoding: str, first: Header) -> Header | None:
+    """A header after a preamble, or with a units row under it; None when the first line's reading stands.
+
+    The data block starts at the first data line (every field a number, a time stamp or missing) followed by
+    BLOCK more. Walking back from it over blank lines: a text line directly under a text line that names
+    at least as many columns as the data rows hold, and whose entries are units, is a units row under that
+    header; otherwise the nearest text line naming that many columns is the header. Lines before the header
+    are a preamble.
+    """
+    with open(path, encoding=encoding, newline="") as fh:
+        head = [s.lstrip("\ufeff") if i == 0 else s for i, s in enumerate(itertools.islice(fh, HEAD_LINES))]
+    start = first.skip - 1  # index of the first header candidate
+    for sep in dict.fromkeys((first.sep, *_DELIMITERS)):
+        found = _search(path, head, start, sep)
+        if found is not None:
+            return found
+    return None
+
+
+def _search(path: Path, head: list[str], start: int, sep: str) -> Header | None:
+    rows = [_fields(s, sep) if s.strip(" \t\r\n") else None for s in head]
+    kinds = [None if r is None else _kind(r, sep) for r in rows]
+    data = next((i for i in range(start + 1, len(head)) if _block_starts(kinds, i)), None)
+    if data is None:
+        return None
+    width = max(_width(rows[i]) for i in range(data, min(data + 20, len(head))) if kinds[i] == "data")
+    names_at = units_at = None
+    for j in range(data - 1, start - 1, -1):
+        if kinds[j] != "text":
+            continue
+        if j > start and kinds[j - 1] == "text" and _names_columns(rows[j - 1], width) and _is_units_row(rows[j]):
+            names_at, units_at = j - 1, j
+            break
+        if _names_columns(rows[j], width):
+            names_at = j
+            break
+    if names_at is None or (names_at == start and units_at is None):
+        return None
+    below = units_at if units_at is not None else names_at
+    first_data = next(i for i in range(below + 1, len(head)) if rows[i] is not None)
+    names = [n.strip() for n in rows[names_at]]
+    notes, conflicts = [], {}
+    if names_at > start:
+        shown = ",".join(f for f in rows[start] if f.strip())
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        notes.append(f"{path}: line(s) {start + 1}-{names_at} before the header (line {names_at + 1}) are a "
+                     f"preamble, not data: ignored (first: '{shown}')")
+    if units_at is not None:
+        names, conflicts, merged = _apply_units_row(path, names, rows[units_at], names_at + 1, units_at + 1)
+        shown = ", ".join(merged[:8]) + (f" (+{len(merged) - 8} more)" if len(merged) > 8 else "")
+        notes.append(f"{path}: line {units_at + 1} under the header is a units row, read as the columns' units: "
+                     f"{shown or 'none'}")
+    sample = head[first_data:first_data + 20]
+    decimal = "," if sep != "," and any("," in s for s in sample) else "."
+    return Header(names, first_data, sep, decimal, names_at + 1, conflicts, tuple(notes))
+
+
+def _fields(line: str, sep: str) -> list[str]:
+    return [f.strip() for f in next(csv.reader([line.strip("\r\n")], delimiter=sep), [])]
+
+
+def _number(text: str, sep: str) -> bool:
+    try:
+        float(text.replace(",", ".") if sep != "," else text)
+    except ValueError:
+        return False
+    return "_" not in text
+
+
+def _kind(fields: list[str], sep: str) -> str:
+    """'data' (numbers, time stamps, missing), 'empty' (only missing), 'text' (no number, no missing token)
+    or 'mixed'."""
+    num = text = missing = 0
+    for f in fields:
+        if not f:
+            continue
+        if f.casefold() in NAN_TOKENS:
+            missing += 1
+        elif _number(f, sep) or _STAMP_FIELD.fullmatch(f):
+            num += 1
+        else:
+            text += 1
+    if not text:
+        return "data" if num else "empty"
+    return "text" if not num and not missing else "mixed"
+
+
+def _block_starts(kinds: list[str | None], i: int) -> bool:
+    if kinds[i] != "data":
+        return False
+    after = [k for k in kinds[i + 1:] if k is not None][:BLOCK]
+    return all(k in ("data", "empty") for k in after)
+
+
+def _width(fields: list[str]) -> int:
+    """Fields up to the last non-empty one."""
+    return max((i + 1 for i, f in enumerate(fields) if f), default=0)
+
+
+def _names_columns(fields: list[str], width: int) -> bool:
+    """A header names (at least half of) as many columns as the data rows hold."""
+    named = sum(1 for f in fields if f)
+    return len(fields) >= width and named >= max(2, (width + 1) // 2) and not fields[0].startswith("#")
+
+
+def _unit_text(entry: str) -> str:
+    """A units-row entry without surrounding brackets; '' for no unit ('-', a clock format like 'hh:mm:ss')."""
+    entry = entry.strip()
+    if len(entry) > 2 and entry[0] + entry[-1] in ("[]", "()", "{}"):
+        entry = entry[1:-1].strip()
+    if entry in ("-", "--", "—") or _CLOCK_UNIT.fullmatch(entry) or any(c in entry for c in "[](){}"):
+        return ""
+    return entry
+
+
+def _is_units_row(fields: list[str]) -> bool:
+    entries = [_unit_text(f) for f in fields if f]
+    known = [e for e in entries if units.lookup(e) is not None or units.normalise_unit(e) in OTHER_UNITS]
+    return 2 * len(known) >= len(entries) > 0 and all(len(f) <= MAX_UNIT_CHARS for f in fields)
+
+
+def _same_unit(a: str, b: str) -> bool:
+    ua, ub = units.lookup(a), units.lookup(b)
+    return ua == ub if ua is not None and ub is not None else units.normalise_unit(a) == units.normalise_unit(b)
+
+
+def _apply_units_row(path: Path, names: list[str], row: list[str], header_line: int, units_line: int
+                     ) -> tuple[list[str], dict[int, str], list[str]]:
+    """'Speed' over 'km/h' -> 'Speed [km/h]', as if the header said so; a differing unit in the name is a conflict."""
+    out, conflicts, merged = list(names), {}, []
+    for pos, (name, entry) in enumerate(zip(names, row)):
+        unit = _unit_text(entry)
+        if not unit or not name:
+            continue
+        written = units.split_header_unit(name)[1]
+        if written is None:  # a last word that is a unit of the same quantity ('speed_kmh' over 'm/s')
+            word = name.replace("_", " ").split()[-1]
+            uw, uu = units.lookup(word), units.lookup(unit)
+            written = word if uw is not None and uu is not None and uw.quantity == uu.quantity else None
+        if written is not None:
+            if not _same_unit(written, unit):
+                conflicts[pos] = (f"{path}: column '{name}' (header line {header_line}) says '{written}' in its name, "
+                                  f"but the units row (line {units_line}) says '{entry}'; correct one of them, or "
+                                  f"state the unit with --columns <canonical>={name}:<unit>")
+            continue
+        out[pos] = f"{name} [{unit}]"
+        merged.append(out[pos])
+    return out, conflicts, merged
 
 
 def _looks_numeric(line: str) -> bool:
-    """True when the first field of a line is a number (a data line, not a header)."""
+    """True when the first field of a line is a number or a time stamp (a data line, not a header)."""
     sep = max(_DELIMITERS, key=line.count)
     first = line.strip(" \t\r\n\ufeff").split(sep)[0].strip().strip("\"'")
     try:
         float(first.replace(",", ".") if sep != "," else first)
     except ValueError:
-        return False
+        return bool(_STAMP_FIELD.fullmatch(first))
     return True
+
+
+def check_units_row(header: Header, selected: dict[str, int], conversions: list[units.Conversion]) -> None:
+    """A selected column whose header name and units row disagree is an error, unless --columns states its unit."""
+    stated = {c.column for c in conversions if c.source == "--columns"}
+    for canon, pos in selected.items():
+        if pos in header.conflicts and canon not in stated:
+            raise DataError(header.conflicts[pos].replace("<canonical>", canon))
 
 
 def read_table(path: Path, encoding: str, header: Header, selected: dict[str, int]) -> pd.DataFrame:
@@ -95,11 +292,18 @@ def read_table(path: Path, encoding: str, header: Header, selected: dict[str, in
             engine="c",
         )
     except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed CSV after header line {header.skip} (pandas: {exc})") from exc
+        where = f"header line {header.skip}" if header.header_line == header.skip else \
+            f"line {header.skip} (header line {header.header_line})"
+        raise DataError(f"{path}: malformed CSV after {where} (pandas: {exc})") from exc
 
 
-def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, int]) -> dict[str, np.ndarray]:
-    """Selected columns as float64 arrays; text that is not a number raises DataError."""
+def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, int],
+               notes: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Selected columns as float64 arrays; text that is not a number raises DataError.
+
+    A `time` column of text time stamps is read as seconds from its first sample (`clock.parse_stamps`,
+    with a note).
+    """
     values: dict[str, np.ndarray] = {}
     for canon, pos in selected.items():
         col = raw[f"c{pos}"]
@@ -107,6 +311,11 @@ def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, 
             values[canon] = col.to_numpy(dtype=np.float64)
             continue
         text = col.astype("string").str.strip()
+        present = (text.notna() & ~text.str.lower().isin(NAN_TOKENS)).to_numpy(dtype=bool)
+        if canon == "time" and present.any() and _is_stamp(str(text[present].iloc[0])):
+            where = f"{src}: column {label(canon, header.names[pos])}"
+            values[canon] = parse_stamps(text, present, where, header.skip + 1, [] if notes is None else notes)
+            continue
         if header.sep != ",":
             text = text.str.replace(",", ".", regex=False)
         num = pd.to_numeric(text, errors="coerce")
@@ -119,6 +328,13 @@ def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, 
             )
         values[canon] = num.to_numpy(dtype=np.float64, na_value=np.nan)
     return values
+
+
+def _is_stamp(value: str) -> bool:
+    try:
+        return stamp_format(value) is not None
+    except ValueError:  # ambiguous: parse_stamps says so
+        return True
 
 
 def strip_trailing_blank(values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

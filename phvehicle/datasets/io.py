@@ -19,7 +19,7 @@ from . import units
 from .checks import Rows, check_units, check_values, handle_invalid
 from .clock import check_time, regrid
 from .columns import NONE, check_column_map, parse_column_map, select_columns
-from .csvfile import ENCODINGS, read_table, sniff, strip_trailing_blank, to_numeric
+from .csvfile import ENCODINGS, check_units_row, read_table, sniff, strip_trailing_blank, to_numeric
 from .schema import ABSENT_MEANING, ALT_WINDOW_COLUMNS, DT, GENERIC_COLUMNS, TRUTH_PREFIX, DataError, Drive, Trip
 
 __all__ = ["load_drive", "parse_column_map"]
@@ -175,8 +175,10 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     src = str(path)
     header = sniff(path, encoding)
     fmt, selected, conversions = select_columns(src, header.names, opts.columns)
+    check_units_row(header, selected, conversions)
     raw = read_table(path, encoding, header, selected)
-    values = to_numeric(src, raw, header, selected)
+    notes: list[str] = list(header.notes)
+    values = to_numeric(src, raw, header, selected, notes)
     values = strip_trailing_blank(values)
     for conv in conversions:
         if conv.factor != 1.0:
@@ -189,7 +191,6 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
             f"{src}: {n} data row(s), fewer than min_samples={opts.min_samples} (the model's history window)"
         )
     rows = Rows(src, n, header.skip + 1, np.arange(n))
-    notes: list[str] = []
     values, segment = handle_invalid(values, rows, opts.drop_invalid, notes)
     check_values(values, rows, notes)
     segment, needs_regrid = check_time(values, segment, rows, notes)
