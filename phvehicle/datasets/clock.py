@@ -22,11 +22,12 @@ SEGMENT_GAP_FACTOR = 4.0  # a step longer than this x the median step (3 or more
 JITTER_TOLERANCE = 0.1  # a 20 Hz log whose steps all lie within dt (1 +- this) is used as is
 EPOCH_S = 1e8  # a time column starting beyond this many seconds (about 3 years) is absolute epoch time
 DAY_S = 86400.0
-# text time stamps (a ',' decimal mark is read as '.' first; ISO 8601 allows both)
-_ZONE = r"(?:Z|[+-]\d{2}(?::?\d{2})?)"
-ISO_STAMP = re.compile(rf"\d{{4}}-\d{{2}}-\d{{2}}[T ]\d{{2}}:\d{{2}}(?::\d{{2}}(?:\.\d+)?)?\s*{_ZONE}?")
-ISO_ZONE = re.compile(rf"\d\s*{_ZONE}$")  # an ISO stamp that ends in a UTC offset or Z
-TIME_OF_DAY = re.compile(r"\d{1,2}:\d{2}:\d{2}(?:\.\d+)?")
+# text time stamps (a ',' decimal mark is read as '.' first; ISO 8601 allows both); written with [0-9] and a
+# literal space, not \d and \s, so that pandas runs them in pyarrow's RE2 instead of row by row in Python
+_ZONE = r"(?:Z|[+-][0-9]{2}(?::?[0-9]{2})?)"
+ISO_STAMP = re.compile(rf"[0-9]{{4}}-[0-9]{{2}}-[0-9]{{2}}[T ][0-9]{{2}}:[0-9]{{2}}(?::[0-9]{{2}}(?:\.[0-9]+)?)? ?{_ZONE}?")
+ISO_ZONE = re.compile(rf"[0-9] ?{_ZONE}$")  # an ISO stamp that ends in a UTC offset or Z
+TIME_OF_DAY = re.compile(r"[0-9]{1,2}:[0-9]{2}:[0-9]{2}(?:\.[0-9]+)?")
 ACCEPTED_STAMPS = ("ISO 8601 ('2023-08-15T14:32:01.123Z', '2023-08-15 14:32:01.123+02:00', '2023-08-15 14:32:01.123'), "
                    "time of day ('14:32:01.123') or a date-time whose format pandas infers unambiguously "
                    "('15-Aug-2023 14:32:01.123')")

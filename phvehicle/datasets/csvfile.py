@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from . import units
-from .clock import parse_stamps, stamp_format
+from .clock import ACCEPTED_STAMPS, parse_stamps, stamp_format
 from .columns import label
 from .schema import DataError, first_rows
 
@@ -117,18 +117,19 @@ def _find_header(path: Path, encoding: str, first: Header) -> Header | None:
         head = [s.lstrip("\ufeff") if i == 0 else s for i, s in enumerate(itertools.islice(fh, HEAD_LINES))]
     start = first.skip - 1  # index of the first header candidate
     for sep in dict.fromkeys((first.sep, *_DELIMITERS)):
-        found = _search(path, head, start, sep)
-        if found is not None:
+        block, found = _search(path, head, start, sep)
+        if block:  # this delimiter splits a data block: its header, or None when the first line stands
             return found
     return None
 
 
-def _search(path: Path, head: list[str], start: int, sep: str) -> Header | None:
+def _search(path: Path, head: list[str], start: int, sep: str) -> tuple[bool, Header | None]:
+    """(whether `sep` splits a data block, the header found above it or None)."""
     rows = [_fields(s, sep) if s.strip(" \t\r\n") else None for s in head]
     kinds = [None if r is None else _kind(r, sep) for r in rows]
     data = next((i for i in range(start + 1, len(head)) if _block_starts(kinds, i)), None)
     if data is None:
-        return None
+        return False, None
     width = max(_width(rows[i]) for i in range(data, min(data + 20, len(head))) if kinds[i] == "data")
     names_at = units_at = None
     for j in range(data - 1, start - 1, -1):
@@ -141,7 +142,7 @@ def _search(path: Path, head: list[str], start: int, sep: str) -> Header | None:
             names_at = j
             break
     if names_at is None or (names_at == start and units_at is None):
-        return None
+        return True, None
     below = units_at if units_at is not None else names_at
     first_data = next(i for i in range(below + 1, len(head)) if rows[i] is not None)
     names = [n.strip() for n in rows[names_at]]
@@ -158,7 +159,7 @@ def _search(path: Path, head: list[str], start: int, sep: str) -> Header | None:
                      f"{shown or 'none'}")
     sample = head[first_data:first_data + 20]
     decimal = "," if sep != "," and any("," in s for s in sample) else "."
-    return Header(names, first_data, sep, decimal, names_at + 1, conflicts, tuple(notes))
+    return True, Header(names, first_data, sep, decimal, names_at + 1, conflicts, tuple(notes))
 
 
 def _fields(line: str, sep: str) -> list[str]:
@@ -245,9 +246,10 @@ def _apply_units_row(path: Path, names: list[str], row: list[str], header_line: 
             written = word if uw is not None and uu is not None and uw.quantity == uu.quantity else None
         if written is not None:
             if not _same_unit(written, unit):
+                bare = units.split_header_unit(name)[0]
                 conflicts[pos] = (f"{path}: column '{name}' (header line {header_line}) says '{written}' in its name, "
                                   f"but the units row (line {units_line}) says '{entry}'; correct one of them, or "
-                                  f"state the unit with --columns <canonical>={name}:<unit>")
+                                  f"state the unit with --columns <canonical>={bare}:<unit>")
             continue
         out[pos] = f"{name} [{unit}]"
         merged.append(out[pos])
@@ -322,9 +324,10 @@ def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, 
         bad = (num.isna() & text.notna() & ~text.str.lower().isin(NAN_TOKENS)).to_numpy(dtype=bool)
         if bad.any():
             first = text[bad].iloc[0]
+            hint = f"; a time column holds numbers or text time stamps: {ACCEPTED_STAMPS}" if canon == "time" else ""
             raise DataError(
                 f"{src}: column {label(canon, header.names[pos])}: non-numeric text in "
-                f"{first_rows(bad, offset=header.skip + 1)}; first bad value {first!r}"
+                f"{first_rows(bad, offset=header.skip + 1)}; first bad value {first!r}{hint}"
             )
         values[canon] = num.to_numpy(dtype=np.float64, na_value=np.nan)
     return values
