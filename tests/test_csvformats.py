@@ -205,15 +205,17 @@ def test_units_row_is_read_as_if_the_header_said_it(tmp_path: Path) -> None:
     drive = load_drive(path, parse_column_map(columns))
     pd.testing.assert_frame_equal(drive.frame, reference(tmp_path, df), rtol=1e-7)
     described = {c.column: c.describe() for c in drive.conversions}
-    assert described["vel"] == "vel <- 'Speed [km/h]' [km/h, header]: x 0.277778 -> m/s"
-    assert described["acc"] == "acc <- 'AccX [G]' [G, header]: x 9.80665 -> m/s^2"
-    assert described["time"] == "time <- 'Time [s]' [s, header]: already SI"
+    assert described["vel"] == "vel <- 'Speed' [km/h, units row]: x 0.277778 -> m/s"
+    assert described["acc"] == "acc <- 'AccX' [G, units row]: x 9.80665 -> m/s^2"
+    assert described["time"] == "time <- 'Time' [s, units row]: already SI"
     note = next(n for n in drive.notes if "units row" in n)
     assert "line 2 under the header is a units row" in note and "Speed [km/h]" in note, note
     same = path.with_name("same.csv")  # the header saying it gives the same frame
     in_file_units(df).set_axis(["Time [s]", "Speed [km/h]", "Torque [Nm]", "Gear", "Alt [m]", "AccX [G]"],
                                axis=1).to_csv(same, index=False, float_format="%.9g")
-    pd.testing.assert_frame_equal(load_drive(same, parse_column_map(columns)).frame, drive.frame)
+    header = load_drive(same, parse_column_map(columns))
+    pd.testing.assert_frame_equal(header.frame, drive.frame)
+    assert [(c.unit, c.factor) for c in header.conversions] == [(c.unit, c.factor) for c in drive.conversions]
 
 
 def test_units_row_keeps_physical_line_numbers_in_errors(tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 import itertools
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +46,7 @@ class Header:
     decimal: str
     line: int = 0  # physical line of the header (0: same as `skip`)
     conflicts: dict[int, str] = field(default_factory=dict)  # position -> message: header and units row disagree
+    from_units_row: dict[int, str] = field(default_factory=dict)  # position -> the name as written, unit appended
     notes: tuple[str, ...] = ()
 
     @property
@@ -146,20 +147,22 @@ def _search(path: Path, head: list[str], start: int, sep: str) -> tuple[bool, He
     below = units_at if units_at is not None else names_at
     first_data = next(i for i in range(below + 1, len(head)) if rows[i] is not None)
     names = [n.strip() for n in rows[names_at]]
-    notes, conflicts = [], {}
+    notes, conflicts, merged = [], {}, []
     if names_at > start:
         shown = ",".join(f for f in rows[start] if f.strip())
         shown = shown if len(shown) <= 60 else shown[:57] + "..."
         notes.append(f"{path}: line(s) {start + 1}-{names_at} before the header (line {names_at + 1}) are a "
                      f"preamble, not data: ignored (first: '{shown}')")
     if units_at is not None:
+        written = names
         names, conflicts, merged = _apply_units_row(path, names, rows[units_at], names_at + 1, units_at + 1)
-        shown = ", ".join(merged[:8]) + (f" (+{len(merged) - 8} more)" if len(merged) > 8 else "")
+        shown = ", ".join(names[i] for i in merged[:8]) + (f" (+{len(merged) - 8} more)" if len(merged) > 8 else "")
         notes.append(f"{path}: line {units_at + 1} under the header is a units row, read as the columns' units: "
                      f"{shown or 'none'}")
     sample = head[first_data:first_data + 20]
     decimal = "," if sep != "," and any("," in s for s in sample) else "."
-    return True, Header(names, first_data, sep, decimal, names_at + 1, conflicts, tuple(notes))
+    from_row = {i: written[i] for i in merged} if units_at is not None else {}
+    return True, Header(names, first_data, sep, decimal, names_at + 1, conflicts, from_row, tuple(notes))
 
 
 def _fields(line: str, sep: str) -> list[str]:
@@ -232,7 +235,7 @@ def _same_unit(a: str, b: str) -> bool:
 
 
 def _apply_units_row(path: Path, names: list[str], row: list[str], header_line: int, units_line: int
-                     ) -> tuple[list[str], dict[int, str], list[str]]:
+                     ) -> tuple[list[str], dict[int, str], list[int]]:
     """'Speed' over 'km/h' -> 'Speed [km/h]', as if the header said so; a differing unit in the name is a conflict."""
     out, conflicts, merged = list(names), {}, []
     for pos, (name, entry) in enumerate(zip(names, row)):
@@ -252,7 +255,7 @@ def _apply_units_row(path: Path, names: list[str], row: list[str], header_line: 
                                   f"state the unit with --columns <canonical>={bare}:<unit>")
             continue
         out[pos] = f"{name} [{unit}]"
-        merged.append(out[pos])
+        merged.append(pos)
     return out, conflicts, merged
 
 
@@ -267,12 +270,21 @@ def _looks_numeric(line: str) -> bool:
     return True
 
 
-def check_units_row(header: Header, selected: dict[str, int], conversions: list[units.Conversion]) -> None:
-    """A selected column whose header name and units row disagree is an error, unless --columns states its unit."""
+def apply_units_row(header: Header, selected: dict[str, int], conversions: list[units.Conversion]
+                    ) -> list[units.Conversion]:
+    """Say where a selected column's unit came from; a header name and units row that disagree are an error,
+    unless --columns states the unit."""
     stated = {c.column for c in conversions if c.source == "--columns"}
     for canon, pos in selected.items():
         if pos in header.conflicts and canon not in stated:
             raise DataError(header.conflicts[pos].replace("<canonical>", canon))
+    out = []
+    for conv in conversions:
+        pos = selected[conv.column]
+        if pos in header.from_units_row and conv.source == "header":
+            conv = replace(conv, file_column=header.from_units_row[pos], source="units row")
+        out.append(conv)
+    return out
 
 
 def read_table(path: Path, encoding: str, header: Header, selected: dict[str, int]) -> pd.DataFrame:

@@ -19,7 +19,7 @@ from . import units
 from .checks import Rows, check_units, check_values, handle_invalid
 from .clock import check_time, regrid
 from .columns import NONE, check_column_map, parse_column_map, select_columns
-from .csvfile import ENCODINGS, check_units_row, read_table, sniff, strip_trailing_blank, to_numeric
+from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
 from .schema import ABSENT_MEANING, ALT_WINDOW_COLUMNS, DT, GENERIC_COLUMNS, TRUTH_PREFIX, DataError, Drive, Trip
 
 __all__ = ["load_drive", "parse_column_map"]
@@ -175,7 +175,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     src = str(path)
     header = sniff(path, encoding)
     fmt, selected, conversions = select_columns(src, header.names, opts.columns)
-    check_units_row(header, selected, conversions)
+    conversions = apply_units_row(header, selected, conversions)
     raw = read_table(path, encoding, header, selected)
     notes: list[str] = list(header.notes)
     values = to_numeric(src, raw, header, selected, notes)
