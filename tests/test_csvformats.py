@@ -228,6 +228,19 @@ def test_units_row_keeps_physical_line_numbers_in_errors(tmp_path: Path) -> None
     assert path.read_text().splitlines()[59].split(",")[1] == "fast"
 
 
+@pytest.mark.parametrize("entries", [("sec", "m/s", "N.m", "-", "ft", "m/s/s"), ("[s]", "(m/s)", "%", "", "m", "m/s2"),
+                                     ("hh:mm:ss.sss", "m/s", "", "", "m", "m/s^2")])
+def test_units_row_spellings(tmp_path: Path, entries: tuple[str, ...]) -> None:
+    """Brackets around an entry, '-' and clock formats (no unit), 'm/s' (a unit, not a clock format)."""
+    df = signals()
+    body = df.assign(alt=df.alt / 0.3048) if "ft" in entries else df
+    path = units_row_file(tmp_path / "units.csv", body, ["time", "vel", "trq", "gear", "alt", "acc"], list(entries))
+    drive = load_drive(path)
+    pd.testing.assert_frame_equal(drive.frame, reference(tmp_path, df), rtol=1e-7)
+    sources = {c.column: c.source for c in drive.conversions}
+    assert sources["vel"] == "units row" and sources["time"] == ("assumed" if ":" in entries[0] else "units row")
+
+
 def test_stated_unit_wins_over_the_units_row(tmp_path: Path) -> None:
     df = signals()
     path = units_row_file(tmp_path / "units.csv", in_file_units(df), ["time", "Speed", "trq", "gear", "alt", "acc"],

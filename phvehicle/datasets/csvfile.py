@@ -33,7 +33,7 @@ OTHER_UNITS = frozenset({"%", "rpm", "1/min", "nm", "n.m", "n m", "kpa", "mpa", 
                          "°", "°c", "degc", "°f", "v", "mv", "a", "hz", "n", "kn", "kw", "w", "l", "l/h", "lambda",
                          "rad", "rad/s", "deg/s", "°/s", "kg", "mm", "cm", "bit", "raw", "user"})
 # a units-row entry naming a clock format, not a unit ('hh:mm:ss.sss', 'UTC'): the column keeps its name
-_CLOCK_UNIT = re.compile(r"(?i)utc|gmt|local(?:\s*time)?|[hmsdy]{1,4}(?:[:./ -][hmsdy]{1,4})+(?:\.s+)?")
+_CLOCK_UNIT = re.compile(r"(?i)utc|gmt|local(?:\s*time)?|[hmsdy]{1,4}(?:[:. -][hmsdy]{1,4})+")  # not '/': m/s
 _STAMP_FIELD = re.compile(r"(?:\d{4}-\d{2}-\d{2}[T ])?\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*(?:Z|[+-]\d{2}(?::?\d{2})?)?"
                           r"|\d{1,4}[-/.][A-Za-z0-9]{2,9}[-/.]\d{2,4}[ T]\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?")
 
