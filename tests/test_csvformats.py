@@ -403,3 +403,20 @@ def test_blank_line_after_a_plain_header_is_still_a_row(tmp_path: Path) -> None:
     lines = ["time,vel,trq,gear,alt,acc", ""] + [cells(list(row)) for row in df.itertuples(index=False)]
     message = load_error(write_lines(tmp_path / "d.csv", lines))
     assert "column 'time': NaN/inf or empty value in 1 row(s), first at line(s) 2" in message, message
+
+
+def test_inspect_reads_a_logger_export_and_refuses_a_unit_conflict(tmp_path: Path, capsys) -> None:
+    from phvehicle.cli import main
+
+    path = logger_file(tmp_path / "export.csv", signals(), MOTEC_PREAMBLE)
+    assert main(["inspect", str(path), "--columns", MAP]) == 0
+    out, err = capsys.readouterr()
+    assert "unit: vel <- 'Ground Speed' [km/h, units row]: x 0.277778 -> m/s" in out, out
+    assert "line 12 under the header is a units row" in out and "line(s) 1-10 before the header (line 11)" in out
+    text = path.read_text().replace('"Ground Speed"', '"Ground Speed [mph]"', 1)
+    bad = write_lines(tmp_path / "bad.csv", text.splitlines())
+    assert main(["inspect", str(bad), "--columns", MAP]) == 2
+    out, err = capsys.readouterr()
+    assert err.count("\n") == 1 and "column 'Ground Speed [mph]' (header line 11) says 'mph' in its name, but the " \
+                                      "units row (line 12) says 'km/h'" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv", "export.csv"]
