@@ -224,7 +224,8 @@ def test_units_row_keeps_physical_line_numbers_in_errors(tmp_path: Path) -> None
     path = units_row_file(tmp_path / "units.csv", df, ["time", "vel", "trq", "gear", "alt", "acc"],
                           ["s", "km/h", "Nm", "-", "m", "g"])
     message = load_error(path)
-    assert message.endswith("column 'vel' (file column 'vel [km/h]'): non-numeric text in 1 row(s), first at line(s) 60; first bad value 'fast'")
+    assert message.endswith("column 'vel' (file column 'vel [km/h]'): non-numeric text in 1 row(s), first at "
+                            "line(s) 60; first bad value 'fast'")
     assert path.read_text().splitlines()[59].split(",")[1] == "fast"
 
 
@@ -288,8 +289,9 @@ MOTEC_PREAMBLE = [
     "",
     "",
 ]
-AIM_PREAMBLE = ['"Format","AiM CSV File"', '"Session","Race 1"', '"Vehicle","DR01"', '"Date","Tuesday, August 15, 2023"',
-                '"Time","14:32"', '"Sample Rate","20"', '"Duration","9.950"', '"Segment","Session"', ""]
+AIM_PREAMBLE = ['"Format","AiM CSV File"', '"Session","Race 1"', '"Vehicle","DR01"',
+                '"Date","Tuesday, August 15, 2023"', '"Time","14:32"', '"Sample Rate","20"', '"Duration","9.950"',
+                '"Segment","Session"', ""]
 CHANNELS = ["Time", "Ground Speed", "Engine Torque", "Gear", "Altitude", "G Force Long", "Lap"]
 
 
@@ -315,7 +317,7 @@ def test_logger_export_with_preamble_and_units_row(tmp_path: Path, preamble: lis
     drive = load_drive(path, parse_column_map(MAP))
     pd.testing.assert_frame_equal(drive.frame, reference(tmp_path, df), rtol=1e-7)
     header = len(preamble) + 1
-    assert any(f"line(s) 1-{header - 1} before the header (line {header}) are a preamble" in n for n in drive.notes)
+    assert any(f"lines 1-{header - 1} before the header (line {header}): a preamble" in n for n in drive.notes)
     assert any(f"line {header + 1} under the header is a units row" in n for n in drive.notes)
 
 
@@ -346,6 +348,40 @@ def test_preamble_with_iso_stamps_semicolons_and_decimal_commas(tmp_path: Path) 
                                               "acc=Beschleunigung"))
     pd.testing.assert_frame_equal(drive.frame, reference(tmp_path, df), rtol=1e-7)
     assert any("ISO 8601 date-times with UTC offsets" in n for n in drive.notes)
+
+
+RACECHRONO = [
+    "This file is created using RaceChrono v8.0.0 ( http://www.racechrono.com/ ).",
+    "Format,3",
+    'Session title,"Putnam 15.8."',
+    "Session type,Lap timing",
+    "Driver name,",
+    "Created,15/08/2023,14:32",
+    "Note,",
+    "",
+    "Timestamp (s),Lap (#),Speed (GPS),Torque (Nm),Gear,Altitude (m),Longitudinal acceleration",
+    "unix time,,km/h,N.m,,m,G",
+    ",,100: gps,200: obd,200: obd,100: gps,300: imu",
+]
+
+
+def test_racechrono_units_and_channel_source_rows(tmp_path: Path) -> None:
+    """A units row with a channel-source row under it; 'Timestamp (s)' keeps its own unit over 'unix time', and
+    'Speed (GPS)' (no unit in its name) takes km/h from the units row."""
+    df = signals()
+    body = in_file_units(df)
+    lines = list(RACECHRONO)
+    lines += [cells([f"{1.6921e9 + row[0]:.3f}", "", *row[1:]]) for row in body.itertuples(index=False)]
+    path = write_lines(tmp_path / "session.csv", lines)
+    drive = load_drive(path, parse_column_map("time=Timestamp,vel=Speed (GPS),trq=Torque,alt=Altitude,"
+                                              "acc=Longitudinal acceleration"))
+    pd.testing.assert_frame_equal(drive.frame, reference(tmp_path, df), rtol=1e-7)
+    described = {c.column: c.describe() for c in drive.conversions}
+    assert described["vel"] == "vel <- 'Speed (GPS)' [km/h, units row]: x 0.277778 -> m/s"
+    assert described["time"] == "time <- 'Timestamp (s)' [s, header]: already SI"
+    assert any("line 11 between the units row and the data: text, not data: ignored" in n
+               for n in drive.notes), drive.notes
+    assert any("absolute time" in n for n in drive.notes)
 
 
 def test_preamble_errors_name_physical_lines(tmp_path: Path) -> None:
@@ -412,7 +448,8 @@ def test_inspect_reads_a_logger_export_and_refuses_a_unit_conflict(tmp_path: Pat
     assert main(["inspect", str(path), "--columns", MAP]) == 0
     out, err = capsys.readouterr()
     assert "unit: vel <- 'Ground Speed' [km/h, units row]: x 0.277778 -> m/s" in out, out
-    assert "line 12 under the header is a units row" in out and "line(s) 1-10 before the header (line 11)" in out
+    assert "line 12 under the header is a units row" in out
+    assert "lines 1-10 before the header (line 11): a preamble" in out
     text = path.read_text().replace('"Ground Speed"', '"Ground Speed [mph]"', 1)
     bad = write_lines(tmp_path / "bad.csv", text.splitlines())
     assert main(["inspect", str(bad), "--columns", MAP]) == 2

@@ -25,7 +25,8 @@ DAY_S = 86400.0
 # text time stamps (a ',' decimal mark is read as '.' first; ISO 8601 allows both); written with [0-9] and a
 # literal space, not \d and \s, so that pandas runs them in pyarrow's RE2 instead of row by row in Python
 _ZONE = r"(?:Z|[+-][0-9]{2}(?::?[0-9]{2})?)"
-ISO_STAMP = re.compile(rf"[0-9]{{4}}-[0-9]{{2}}-[0-9]{{2}}[T ][0-9]{{2}}:[0-9]{{2}}(?::[0-9]{{2}}(?:\.[0-9]+)?)? ?{_ZONE}?")
+ISO_STAMP = re.compile(rf"[0-9]{{4}}-[0-9]{{2}}-[0-9]{{2}}[T ][0-9]{{2}}:[0-9]{{2}}"
+                       rf"(?::[0-9]{{2}}(?:\.[0-9]+)?)? ?{_ZONE}?")
 ISO_ZONE = re.compile(rf"[0-9] ?{_ZONE}$")  # an ISO stamp that ends in a UTC offset or Z
 TIME_OF_DAY = re.compile(r"[0-9]{1,2}:[0-9]{2}:[0-9]{2}(?:\.[0-9]+)?")
 ACCEPTED_STAMPS = ("ISO 8601 ('2023-08-15T14:32:01.123Z', '2023-08-15 14:32:01.123+02:00', '2023-08-15 14:32:01.123'), "

@@ -34,7 +34,8 @@ OTHER_UNITS = frozenset({"%", "rpm", "1/min", "nm", "n.m", "n m", "kpa", "mpa", 
                          "rad", "rad/s", "deg/s", "°/s", "kg", "mm", "cm", "bit", "raw", "user"})
 # a units-row entry naming a clock format, not a unit ('hh:mm:ss.sss', 'UTC'): the column keeps its name
 _CLOCK_UNIT = re.compile(r"(?i)utc|gmt|local(?:\s*time)?|[hmsdy]{1,4}(?:[:. -][hmsdy]{1,4})+")  # not '/': m/s
-_STAMP_FIELD = re.compile(r"(?:\d{4}-\d{2}-\d{2}[T ])?\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*(?:Z|[+-]\d{2}(?::?\d{2})?)?"
+_STAMP_FIELD = re.compile(r"(?:\d{4}-\d{2}-\d{2}[T ])?\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?"
+                          r"\s*(?:Z|[+-]\d{2}(?::?\d{2})?)?"
                           r"|\d{1,4}[-/.][A-Za-z0-9]{2,9}[-/.]\d{2,4}[ T]\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?")
 
 
@@ -132,26 +133,17 @@ def _search(path: Path, head: list[str], start: int, sep: str) -> tuple[bool, He
     if data is None:
         return False, None
     width = max(_width(rows[i]) for i in range(data, min(data + 20, len(head))) if kinds[i] == "data")
-    names_at = units_at = None
-    for j in range(data - 1, start - 1, -1):
-        if kinds[j] != "text":
-            continue
-        if j > start and kinds[j - 1] == "text" and _names_columns(rows[j - 1], width) and _is_units_row(rows[j]):
-            names_at, units_at = j - 1, j
-            break
-        if _names_columns(rows[j], width):
-            names_at = j
-            break
+    names_at, units_at = _locate(rows, kinds, start, data, width)
     if names_at is None or (names_at == start and units_at is None):
         return True, None
     below = units_at if units_at is not None else names_at
-    first_data = next(i for i in range(below + 1, len(head)) if rows[i] is not None)
+    first_data = data if units_at is not None else next(i for i in range(below + 1, len(head)) if rows[i] is not None)
     names = [n.strip() for n in rows[names_at]]
     notes, conflicts, merged = [], {}, []
     if names_at > start:
         shown = ",".join(f for f in rows[start] if f.strip())
         shown = shown if len(shown) <= 60 else shown[:57] + "..."
-        notes.append(f"{path}: line(s) {start + 1}-{names_at} before the header (line {names_at + 1}) are a "
+        notes.append(f"{path}: {_span(start + 1, names_at)} before the header (line {names_at + 1}): a "
                      f"preamble, not data: ignored (first: '{shown}')")
     if units_at is not None:
         written = names
@@ -159,10 +151,40 @@ def _search(path: Path, head: list[str], start: int, sep: str) -> tuple[bool, He
         shown = ", ".join(names[i] for i in merged[:8]) + (f" (+{len(merged) - 8} more)" if len(merged) > 8 else "")
         notes.append(f"{path}: line {units_at + 1} under the header is a units row, read as the columns' units: "
                      f"{shown or 'none'}")
+        between = [i for i in range(units_at + 1, data) if rows[i] is not None]
+        if between:
+            shown = ",".join(f for f in rows[between[0]] if f)
+            shown = shown if len(shown) <= 60 else shown[:57] + "..."
+            notes.append(f"{path}: {_span(between[0] + 1, between[-1] + 1)} between the units row and the data: "
+                         f"text, not data: ignored (first: '{shown}')")
     sample = head[first_data:first_data + 20]
     decimal = "," if sep != "," and any("," in s for s in sample) else "."
     from_row = {i: written[i] for i in merged} if units_at is not None else {}
     return True, Header(names, first_data, sep, decimal, names_at + 1, conflicts, from_row, tuple(notes))
+
+
+def _span(first: int, last: int) -> str:
+    return f"line {first}" if first == last else f"lines {first}-{last}"
+
+
+def _locate(rows: list[list[str] | None], kinds: list[str | None], start: int, data: int, width: int
+            ) -> tuple[int | None, int | None]:
+    """(header, units row) line indices above the data line `data`; either may be None.
+
+    In the text and blank lines directly above the data, the nearest header line with a units row under it
+    wins (text rows between the units row and the data, like a RaceChrono channel-source row, are then
+    skipped). Otherwise the nearest text line naming `width` columns is the header.
+    """
+    j = data - 1
+    while j > start and kinds[j] in (None, "text"):
+        if kinds[j] == "text" and kinds[j - 1] == "text" and _names_columns(rows[j - 1], width) \
+                and _is_units_row(rows[j]):
+            return j - 1, j
+        j -= 1
+    for j in range(data - 1, start - 1, -1):
+        if kinds[j] == "text" and _names_columns(rows[j], width):
+            return j, None
+    return None, None
 
 
 def _fields(line: str, sep: str) -> list[str]:
@@ -223,15 +245,14 @@ def _unit_text(entry: str) -> str:
     return entry
 
 
+def _known_unit(text: str) -> bool:
+    return units.lookup(text) is not None or units.normalise_unit(text) in OTHER_UNITS
+
+
 def _is_units_row(fields: list[str]) -> bool:
     entries = [_unit_text(f) for f in fields if f]
-    known = [e for e in entries if units.lookup(e) is not None or units.normalise_unit(e) in OTHER_UNITS]
+    known = [e for e in entries if _known_unit(e)]
     return 2 * len(known) >= len(entries) > 0 and all(len(f) <= MAX_UNIT_CHARS for f in fields)
-
-
-def _same_unit(a: str, b: str) -> bool:
-    ua, ub = units.lookup(a), units.lookup(b)
-    return ua == ub if ua is not None and ub is not None else units.normalise_unit(a) == units.normalise_unit(b)
 
 
 def _apply_units_row(path: Path, names: list[str], row: list[str], header_line: int, units_line: int
@@ -247,8 +268,9 @@ def _apply_units_row(path: Path, names: list[str], row: list[str], header_line: 
             word = name.replace("_", " ").split()[-1]
             uw, uu = units.lookup(word), units.lookup(unit)
             written = word if uw is not None and uu is not None and uw.quantity == uu.quantity else None
-        if written is not None:
-            if not _same_unit(written, unit):
+        if written is not None and (_known_unit(written) or not _known_unit(unit)):
+            # the name's own unit stands ('Timestamp (s)' over 'unix time'); two physical units must agree
+            if None not in (units.lookup(written), units.lookup(unit)) and units.lookup(written) != units.lookup(unit):
                 bare = units.split_header_unit(name)[0]
                 conflicts[pos] = (f"{path}: column '{name}' (header line {header_line}) says '{written}' in its name, "
                                   f"but the units row (line {units_line}) says '{entry}'; correct one of them, or "
