@@ -112,6 +112,7 @@ def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_fra
         "gears": sorted(int(g) for g in np.unique(drive.column("gear"))) if drive.has("gear") else [],
         "channels": sorted(drive.present),
         "gear_source": drive.gear_source,
+        "acc_source": drive.acc_source,
         "gear_ratios_rpm_per_mps": {str(g): r for g, r in drive.gear_ratios.items()},
         "conversions": sorted({c.describe() for c in drive.conversions}),
         "trips": [{"file": t.source, "samples": t.stop - t.start,
@@ -144,6 +145,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     print(f"  {gears}, speed {info['speed_range_mps'][0]:.2f}-{info['speed_range_mps'][1]:.2f} m/s")
     for conversion in info["conversions"]:
         print(f"  unit: {conversion}")
+    if info["acc_source"] == "speed":
+        from phvehicle.datasets.derived_acc import describe
+
+        print(f"  acceleration: none logged; {describe(1.0 / info['sample_rate_hz'])}")
     if len(info["trips"]) > 1:
         for trip in info["trips"]:
             print(f"  trip {Path(trip['file']).name}: {trip['samples']} samples, {trip['segments']} segment(s)")

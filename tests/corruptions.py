@@ -127,7 +127,8 @@ SHORT = Reject("vel", None, r"covers \d+\.\d+ km")
 
 CASES: list[Case] = [
     # columns
-    Case("missing column acc", "columns", lambda d: plain(d.drop(columns="acc")), Reject("acc", None, "missing required")),
+    Case("missing column acc", "columns", lambda d: plain(d.drop(columns="acc")),
+         Accept(note="the target acceleration is dv/dt from the speed")),
     Case("missing columns vel and trq", "columns", lambda d: plain(d.drop(columns=["vel", "trq"])),
          Reject("vel", None, r"missing required column\(s\) 'vel'.*'trq'")),
     Case("missing column brk", "columns", lambda d: plain(d.drop(columns="brk")),

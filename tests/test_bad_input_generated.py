@@ -139,7 +139,7 @@ def variants(draw, base: pd.DataFrame) -> Variant:
             return Variant(kind, df, expect=Reject("vel", None, "never moves"))
         return Variant(kind, df)
     if kind == "columns":
-        required = ["vel", "trq", "acc"]
+        required = ["vel", "trq"]  # without acc the target is dv/dt of the speed (test_noacc.py)
         drop = draw(st.lists(st.sampled_from(["vel", "trq", "brk", "gear", "alt", "acc"]), unique=True, max_size=3))
         extra = draw(st.lists(st.text("abcdefghijklmnopqrstuvwxyzÄÖÜßé_", min_size=1, max_size=6), unique=True,
                               max_size=3))

@@ -90,7 +90,6 @@ def test_parse_column_map_trims_and_normalises() -> None:
         ("vel=a,,acc=b", "bad entry ''"),
         ("speed=Speed", "unknown canonical column 'speed'"),
         ("vel=none", "'vel' is required"),
-        ("acc=none", "'acc' is required"),
         ("vel=a,vel=b", "'vel' is given twice"),
         ("vel=Speed,acc=SPEED", "mapped to more than one"),
     ],
@@ -335,7 +334,7 @@ def test_fewer_samples_than_history_window(tmp_path: Path) -> None:
     assert load_drive(path, min_samples=10).n == 10
 
 
-@pytest.mark.parametrize("column", ["acc", "trq", "vel"])
+@pytest.mark.parametrize("column", ["trq", "vel"])  # without acc the target is dv/dt (test_noacc.py)
 def test_missing_required_column(tmp_path: Path, column: str) -> None:
     message = expect_error(write(tmp_path, generic().drop(columns=column)), column, None,
                            r"missing required column", r"columns found: time, ", rf"--columns {column}=<file column>")

@@ -138,3 +138,19 @@ def no_altitude(requested: str, source: str) -> AccFrame:
                         "without a grade the gravity in 'acc' can be neither estimated nor removed; leave --acc-frame "
                         "at auto (a flat road, kinematic acceleration)")
     return AccFrame(requested, 0.0, "kinematic", "no altitude: a flat road, nothing to separate")
+
+
+def no_accelerometer(requested: str, acc_lag: str, source: str) -> AccFrame:
+    """Without an accelerometer the target is dv/dt of the speed: kinematic by construction, and there is no
+    accelerometer to give a frame or a delay to (`--acc-frame specific`, `--acc-lag SECONDS` are refused)."""
+    if requested not in FRAMES:
+        raise DataError(f"--acc-frame {requested!r}: expected one of {', '.join(FRAMES)}")
+    why = "the data has no acceleration column (acc is dv/dt of the speed)"
+    if requested == "specific":
+        raise DataError(f"{source}: --acc-frame specific describes an accelerometer that senses gravity, and {why}, "
+                        "which senses none; leave --acc-frame at auto (or kinematic)")
+    if str(acc_lag).strip().lower() not in ("auto", "off"):
+        raise DataError(f"{source}: --acc-lag {acc_lag} shifts the accelerometer against the speed, and {why}: "
+                        "there is nothing to align; leave --acc-lag at auto (or off)")
+    return AccFrame(requested, 0.0, "kinematic", "no accelerometer: the target is dv/dt of the speed, which senses "
+                    "no gravity (kinematic by construction)")

@@ -34,22 +34,30 @@ class AccLag:
     corr_at_lag: float
     corr_at_zero: float
     applied: bool
-    how: str  # "auto" | "off" | "given"
+    how: str  # "auto" | "off" | "given" | "none: ..." (no accelerometer)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def speed_derivative(v: np.ndarray, segment: np.ndarray, dt: float) -> np.ndarray:
-    """dv/dt per segment by a Savitzky-Golay derivative over DERIVATIVE_S (plain gradient on short pieces)."""
+def derivative_window(window_s: float, dt: float, polyorder: int = 2) -> int:
+    """The odd number of samples of a Savitzky-Golay window of about `window_s` (at least polyorder + 2, and 5)."""
+    return max(5, polyorder + 2, int(round(window_s / dt)) | 1)
+
+
+def speed_derivative(v: np.ndarray, segment: np.ndarray, dt: float, window_s: float = DERIVATIVE_S,
+                     polyorder: int = 2) -> np.ndarray:
+    """dv/dt per segment by a centred Savitzky-Golay derivative (a local polynomial of `polyorder` over
+    `window_s`; plain gradient on pieces shorter than the window)."""
     from scipy.signal import savgol_filter
 
     out = np.zeros_like(v)
-    win = max(5, int(round(DERIVATIVE_S / dt)) | 1)
+    win = derivative_window(window_s, dt, polyorder)
     for s in np.unique(segment):
         idx = np.flatnonzero(segment == s)
         x = v[idx]
-        out[idx] = savgol_filter(x, win, 2, deriv=1, delta=dt) if x.size >= win else (np.gradient(x, dt) if x.size > 1 else 0.0)
+        out[idx] = savgol_filter(x, win, polyorder, deriv=1, delta=dt) if x.size >= win else (
+            np.gradient(x, dt) if x.size > 1 else 0.0)
     return out
 
 
@@ -108,6 +116,8 @@ def align_acc(drive: Drive, how: str = "auto") -> tuple[Drive, AccLag]:
     """Estimate the lag of acc behind dv/dt and, per `how`, remove it: "auto" when at least
     MIN_LAG_SAMPLES and it removes at least MIN_GAIN of the mismatch 1 - r^2, "off" never, or a number of
     seconds given by the user."""
+    if drive.acc_derived:  # acc is dv/dt of the speed itself: no delay (check_options refuses a given one)
+        return drive, AccLag(0, 0.0, float("nan"), float("nan"), False, "none: acc derived from the speed")
     est = estimate_acc_lag(drive)
     if how == "off":
         return drive, replace(est, how="off")

@@ -99,7 +99,7 @@ def check_values(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) ->
     if "brk" in values:
         _check_brake(values, rows, notes)
     _check_magnitudes(values, rows)
-    big = np.abs(values["acc"]) > ACC_TRANSIENT
+    big = np.abs(values["acc"]) > ACC_TRANSIENT if "acc" in values else np.zeros(0, dtype=bool)
     if big.any():
         notes.append(
             f"{rows.source}: column 'acc': |acc| > {ACC_TRANSIENT:g} m/s^2 in {rows.lines(big)}, "
@@ -195,8 +195,10 @@ def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) 
 
     Over one-second windows of motion the speed change must match the mean acceleration: a slope of
     dv/dt against acc near 3.6 means vel is in km/h, near 9.81 that acc is in g (a correlation above
-    0.9 is required, so noisy or unrelated signals are left alone).
+    0.9 is required, so noisy or unrelated signals are left alone). Without acc there is nothing to compare.
     """
+    if "acc" not in values:
+        return
     v, a = values["vel"], values["acc"]
     t = values["time"] if "time" in values and v.size > 1 else np.arange(v.size) * DT
     step = np.diff(t, append=t[-1] + DT) if v.size else np.zeros(0)

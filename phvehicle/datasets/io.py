@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import units
+from . import derived_acc, units
 from .checks import Rows, check_units, check_values, handle_invalid
 from .clock import check_time, regrid
 from .columns import NONE, check_column_map, parse_column_map, select_columns
@@ -44,7 +44,8 @@ def load_drive(
     block starts a new segment); `min_samples` is the shortest accepted file (the model's history
     window). Logs at 5-200 Hz are resampled onto the 20 Hz grid with an anti-aliasing filter; `resample`
     is accepted for compatibility and changes nothing. Without a gear column, an `rpm` column gives
-    derived gears (`gears.derive_gears`).
+    derived gears (`gears.derive_gears`). Without an acceleration column (or with `acc=none`), `acc` is
+    dv/dt of the speed within each segment (`derived_acc.derive_acc`) and `Drive.acc_source` is "speed".
     """
     from .gears import derive_gears
 
@@ -58,6 +59,11 @@ def load_drive(
     declared = {k for k, v in colmap.items() if v == NONE and k != "time"}
     missing = {c for c, (_, required, _) in GENERIC_COLUMNS.items()
                if c not in ("time", "rpm") and not required and c not in frame.columns}
+    acc_source = "speed" if "acc" in missing else "logged"
+    if acc_source == "speed":  # the target of eq. (28) from the speed; before the gears, which read it
+        at = 1 + max(frame.columns.get_loc(c) for c in ("vel", "trq", "brk", "gear") if c in frame.columns)
+        frame.insert(at, "acc", derived_acc.derive_acc(frame["vel"].to_numpy(), frame["segment"].to_numpy(), DT))
+        missing.discard("acc")
     if pieces[0].format == "benchmark":
         missing.discard("alt")
     notes = [note for p in pieces for note in p.notes]
@@ -68,22 +74,28 @@ def load_drive(
         source=str(root),
         format=pieces[0].format,
         dt=DT,
-        absent=frozenset(declared | missing),
+        absent=frozenset(declared | missing) - {"acc"},  # a derived acc is in the frame (acc_source)
         official_split=len(pieces[0].frame) if official else None,
         truth=_read_truth(root if root.is_dir() else root.parent),
         notes=notes,
         conversions=[c for p in pieces for c in p.conversions],
         trips=trips,
         gear_source="column" if "gear" in frame.columns else None,
+        acc_source=acc_source,
     )
     if drive.gear_source is None and drive.has("rpm") and "gear" not in declared:
         derive_gears(drive)
     for column in sorted(missing - {"rpm"}):
         if column == "gear" and drive.gear_source == "rpm":
             continue
-        how = "declared absent" if column in declared else "not in the file"
-        notes.append(f"{root}: {ABSENT_MEANING[column]} ({column} {how})")
+        notes.append(f"{root}: {ABSENT_MEANING[column]} ({_how_absent(column, declared)})")
+    if drive.acc_derived:
+        notes.append(f"{root}: {ABSENT_MEANING['acc']} ({_how_absent('acc', declared)}): {derived_acc.describe(DT)}")
     return drive
+
+
+def _how_absent(column: str, declared: set[str]) -> str:
+    return f"{column} {'declared absent' if column in declared else 'not in the file'}"
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from phvehicle.datasets.accframe import G, AccFrame, decide, estimate_kappa, no_altitude, window_residuals
+from phvehicle.datasets import derived_acc
+from phvehicle.datasets.accframe import G, AccFrame, decide, estimate_kappa, no_accelerometer, no_altitude, window_residuals
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.splits import (  # noqa: F401 (re-exported: the split constants and masks live there)
     BENCHMARK_KM, FIT_KM, OFFICIAL_TRAIN_KM, SHORT_DRIVE_KM, SplitRule, Splits, distance_splits,
@@ -280,6 +281,8 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
     (`acc_frame`: auto | kinematic | specific), b* per trip by eq. (35) on a - kappa g h'. With `b_star`
     (and `kappa`) given (a trained run applied to new data), the target is corrected with them instead.
     `split` is the `--split` rule; `require_splits=False` (inspect) accepts drives too short to split.
+    A drive without an accelerometer (`Drive.acc_derived`: a = dv/dt) has b* = 0 and kappa = 0 by
+    construction, whatever a run that is applied to it learnt of its own accelerometer.
     """
     v, a, dt = drive.column("vel"), drive.column("acc"), drive.dt
     s = road_coordinate(v, dt)
@@ -297,7 +300,9 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
     frame = _acc_frame(drive, a, v, grade, seg, splits.train, acc_frame, kappa)
     a_kin = a - frame.kappa * G * grade if grade is not None and frame.kappa != 0.0 else a
     trips: list[TripBias] = []
-    if b_star is None:
+    if drive.acc_derived:
+        trips, per_sample, b_global = _no_bias(a_kin, drive, splits.train)
+    elif b_star is None:
         trips, per_sample = trip_biases(a_kin, drive, splits.train)
         used = [t for t in trips if t.basis == "training"] or trips
         b_global = float(sum(t.b_star * t.samples for t in used) / max(sum(t.samples for t in used), 1))
@@ -322,8 +327,25 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
     return prepared
 
 
-def check_options(drive: Drive, split: str | SplitRule | None, acc_frame: str) -> None:
-    """Refuse a `--split` or `--acc-frame` the drive cannot honour, before anything else is done with it."""
+def _no_bias(a: np.ndarray, drive: Drive, train: np.ndarray) -> tuple[list[TripBias], np.ndarray, float]:
+    """b* = 0 for every trip of a drive whose acc is dv/dt of the speed: eq. (35) integrates a derivative of v back
+    to v, so there is no offset to estimate (its objective at b = 0 is reported, the filter's end effects)."""
+    v, dt, segment = drive.column("vel"), drive.dt, drive.frame["segment"].to_numpy()
+    out = []
+    for trip in drive.trip_list():
+        inside = np.zeros(a.size, dtype=bool)
+        inside[trip.start:trip.stop] = True
+        mask = train & inside if _one_piece_longer_than_one(train & inside, segment) else inside
+        rms = bias_objective_rms(a, v, dt, mask, segment, 0.0)
+        out.append(TripBias(trip.name, 0.0, derived_acc.BASIS, int(mask.sum()), rms, rms))
+    return out, np.zeros(a.size), 0.0
+
+
+def check_options(drive: Drive, split: str | SplitRule | None, acc_frame: str, acc_lag: str = "auto") -> None:
+    """Refuse a `--split`, `--acc-frame` or `--acc-lag` the drive cannot honour, before anything else is done
+    with it."""
+    if drive.acc_derived:
+        no_accelerometer(acc_frame, acc_lag, drive.source)
     if not drive.has("alt"):
         no_altitude(acc_frame, drive.source)
     distance_splits(road_coordinate(drive.column("vel"), drive.dt), drive.official_split, split, drive.trip_list(),
@@ -332,7 +354,10 @@ def check_options(drive: Drive, split: str | SplitRule | None, acc_frame: str) -
 
 def _acc_frame(drive: Drive, a: np.ndarray, v: np.ndarray, grade: np.ndarray | None, seg: np.ndarray,
                train: np.ndarray, requested: str, kappa: float | None) -> AccFrame:
-    """The frame of the acceleration channel: given by a run, refused or kinematic without altitude, else decided."""
+    """The frame of the acceleration channel: kinematic without an accelerometer, given by a run, refused or
+    kinematic without altitude, else decided."""
+    if drive.acc_derived:
+        return no_accelerometer(requested, "auto", drive.source)
     if kappa is not None:
         return AccFrame("run", float(kappa), "as trained", "the trained run's kappa")
     if grade is None:

@@ -32,7 +32,7 @@ GENERIC_COLUMNS: dict[str, tuple[str, bool, bool]] = {
     "brk": ("brake command, >= 0", False, True),
     "gear": ("integer, 0 = neutral", False, True),
     "alt": ("m", False, True),
-    "acc": ("m/s^2", True, False),
+    "acc": ("m/s^2", False, True),  # without it the target is dv/dt of the speed (derived_acc.py)
     "rpm": ("engine speed, any unit", False, True),
 }
 # What an absent optional column means for the model (the note the loader adds).
@@ -40,7 +40,9 @@ ABSENT_MEANING = {
     "brk": "no brake column: the brake channel is off",
     "gear": "no gear column: one drive kernel (single speed)",
     "alt": "no altitude column: a flat road is assumed (no grade force)",
+    "acc": "no acceleration column",
 }
+ACC_SOURCES = ("logged", "speed")  # Drive.acc_source: the file's accelerometer, or dv/dt derived from vel
 BENCHMARK_COLUMNS: tuple[str, ...] = ("vel", "trq", "brk", "gear", *ALT_WINDOW_COLUMNS, "acc")
 TRUTH_PREFIX = "true_"
 # ground-truth columns of the synthetic benchmark; matched case-insensitively, stored in this case
@@ -93,7 +95,8 @@ class Drive:
     official train/validation split itself (the benchmark folder), otherwise None.
     `present` lists the channels the data holds (absent optional columns switch their channel off),
     `trips` the files (per-trip bias, `--split files:N`), `conversions` how each column's unit was read,
-    `gear_source` whether gears were logged or derived from an engine-speed column.
+    `gear_source` whether gears were logged or derived from an engine-speed column, `acc_source` whether
+    `acc` is the file's accelerometer ("logged") or dv/dt derived from the speed ("speed", derived_acc.py).
     """
 
     frame: pd.DataFrame
@@ -109,6 +112,7 @@ class Drive:
     trips: list["Trip"] = field(default_factory=list)  # the files in order; empty = one trip, the whole drive
     gear_source: str | None = None  # "column", "rpm" (derived, see gears.py) or None (no gear)
     gear_ratios: dict[int, float] = field(default_factory=dict)  # derived gears: rpm per m/s of each gear
+    acc_source: str = "logged"  # "logged" | "speed" (no accelerometer: acc is dv/dt, b* = 0, kinematic)
 
     @property
     def n(self) -> int:
@@ -118,9 +122,16 @@ class Drive:
     def present(self) -> frozenset[str]:
         """The contract columns this drive holds ('alt1..alt21' stands for the benchmark's altitude window)."""
         have = {c for c in GENERIC_COLUMNS if c != "time" and self.has(c)}
+        if self.acc_derived:  # a derivative of vel, not a channel of its own
+            have.discard("acc")
         if self.has_alt_window:
             have.add("alt1..alt21")
         return frozenset(have)
+
+    @property
+    def acc_derived(self) -> bool:
+        """True when the log has no accelerometer and `acc` is dv/dt of the speed."""
+        return self.acc_source == "speed"
 
     def gears(self) -> tuple[int, ...]:
         """The engaged gears (> 0) that occur in the data; () without a gear column."""

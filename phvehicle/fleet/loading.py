@@ -30,6 +30,9 @@ def load_vehicle(vehicle: Vehicle, columns: str | None, *, drop_invalid: bool = 
     drives = [load_drive(t.path, colmap, drop_invalid=drop_invalid, resample=resample) for t in vehicle.trips]
     first = drives[0]
     for t, d in zip(vehicle.trips[1:], drives[1:]):
+        if d.acc_source != first.acc_source:  # a derived acc column would pass the layout check below
+            raise DataError(f"{t.path}: acc is {_acc_label(d)}, but in {vehicle.trips[0].path} it is {_acc_label(first)}; "
+                            "the trips of one vehicle must share one target (declare acc=none for all, or log it in all)")
         if d.format != first.format or list(d.frame.columns) != list(first.frame.columns):
             raise DataError(f"{t.path}: columns {', '.join(d.frame.columns)} ({d.format}) differ from "
                             f"{vehicle.trips[0].path}: {', '.join(first.frame.columns)} ({first.format}); "
@@ -48,5 +51,10 @@ def load_vehicle(vehicle: Vehicle, columns: str | None, *, drop_invalid: bool = 
     drive = Drive(frame=frame, source=source, format=first.format, dt=first.dt, absent=first.absent,
                   official_split=None, truth=first.truth, notes=[n for d in drives for n in d.notes],
                   conversions=[c for d in drives for c in d.conversions], gear_source=first.gear_source,
+                  acc_source=first.acc_source,
                   trips=[Trip(r.file, r.start, r.stop) for r in ranges])  # per-trip b*, as `fit FOLDER`
     return drive, ranges
+
+
+def _acc_label(drive: Drive) -> str:
+    return "derived from the speed (no accelerometer)" if drive.acc_derived else "a logged accelerometer"

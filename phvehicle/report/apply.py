@@ -22,7 +22,8 @@ from phvehicle.report.run import write_text
 
 
 def _prepared(run: LoadedRun, drive: Drive):
-    drive = shift_acc(drive, int(run.state.get("acc_lag_samples", 0)))  # the logger's delay found at fit
+    if not drive.acc_derived:  # the logger's delay found at fit; a target derived from the speed has none
+        drive = shift_acc(drive, int(run.state.get("acc_lag_samples", 0)))
     drive = complete_drive(run.spec, drive)
     check_drive(run.spec, drive)
     prep = prepare(drive, run.spec.grade.smoothing_m, b_star=run.b_star,
@@ -33,6 +34,18 @@ def _prepared(run: LoadedRun, drive: Drive):
         raise DataError(f"{drive.source}: {drive.n} rows (lines 2-{drive.n + 1}) in the longest segment are fewer than "
                         f"the model's history window of {history} samples")
     return prep, ends
+
+
+def _target_warnings(run: LoadedRun, drive: Drive) -> list[str]:
+    """Where the run's target and this data's differ: an accelerometer on one side, dv/dt of the speed on the other."""
+    trained = run.state.get("data", {}).get("acc_source", "logged")
+    if drive.acc_derived and trained != "speed":
+        return [f"this data has no accelerometer: the target is dv/dt of the speed (b* = 0, kinematic), not the run's "
+                f"accelerometer corrected by its b* = {run.b_star:.5f} m/s^2 and kappa"]
+    if not drive.acc_derived and trained == "speed":
+        return ["the run was trained on dv/dt of the speed (no accelerometer): this data's accelerometer is the target "
+                "as logged (b* = 0, kinematic), its own bias and any gravity in it are not removed"]
+    return []
 
 
 def _gear_warnings(run: LoadedRun, prep, ends: np.ndarray) -> tuple[list[str], np.ndarray]:
@@ -66,6 +79,7 @@ def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     run = load_run(root)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
+    warnings += _target_warnings(run, drive)
     out = ev.outputs_at(run.model, prep, ends)
     moving = (prep.drive.column("vel")[ends] >= run.min_speed_mps) & ~flag
     y = prep.acc_bar[ends]
@@ -90,6 +104,7 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
     run = load_run(root)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
+    warnings += _target_warnings(run, drive)
     out = ev.outputs_at(run.model, prep, ends)
     F = forces(out, run.spec.mass)
     outside = _outside(run, prep, ends)

@@ -90,6 +90,9 @@ def noise_estimate(prep: Prepared, ends: np.ndarray) -> dict[str, Any]:
     """The spectral sensor-noise estimate over the validation segment (an estimate, also on real logs)."""
     from phvehicle.datasets.noise import spectral_noise
 
+    if prep.drive.acc_derived:
+        return {"noise_std_mps2": None, "band_hz": None,
+                "method": "not estimated: the target is dv/dt of the speed, whose upper band is the derivative's stopband"}
     if any("resampled" in n for n in prep.drive.notes):  # interpolation, not noise, fills the upper band
         return {"noise_std_mps2": None, "band_hz": None,
                 "method": "not estimated: the log was resampled, so its upper spectrum is interpolation"}

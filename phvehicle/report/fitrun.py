@@ -116,7 +116,8 @@ def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: 
                 "fit_end_km": result.prep.splits.fit_end_km, "train_end_km": result.prep.splits.train_end_km,
                 "windows": {"fit": len(result.ends.fit), "monitor": len(result.ends.monitor),
                             "train": len(result.ends.train), "val": len(result.ends.val)},
-                "min_speed_mps": cfg.min_speed_mps, "model_spec": str(spec_path), "mass_kg": spec.mass}
+                "min_speed_mps": cfg.min_speed_mps, "model_spec": str(spec_path), "mass_kg": spec.mass,
+                "acc_source": result.prep.drive.acc_source}
         spec_text = spec_to_toml(result.spec, f"model spec resolved from {spec_path} for {data['file']}\n"
                                  "\"auto\" keys decided by the data (docs/model.md)")
         metrics = write_fit_run(result, paths, data=data, spec_text=spec_text, log=say, t_start=t_start)
@@ -217,7 +218,8 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     if truth is not None:
         metrics["truth"] = truth
     metrics["noise_estimate"] = ev.noise_estimate(prep, ends.val)
-    metrics["rmse_ratios"] = ev.rmse_ratios(rmse_val, truth, metrics["noise_estimate"])
+    # the truth floor and noise are the simulated accelerometer's: no reference for a target derived from the speed
+    metrics["rmse_ratios"] = ev.rmse_ratios(rmse_val, None if prep.drive.acc_derived else truth, metrics["noise_estimate"])
     _write_state(result, paths, metrics)
     timings["total"] = time.perf_counter() - t_start if t_start is not None else sum(timings.values())
     metrics["timings_s"] = timings

@@ -52,6 +52,10 @@ def _data_preparation(m: Mapping[str, Any]) -> list[str]:
                          + (f" {_f(row.get('blackbox'))} |" if bb else ""))
     d, b, frame = m["data"], m["bias"], m.get("acc_frame") or {}
     lines += ["", "## Data preparation", "", f"- Split: `{d.get('split')}` (docs/data.md, Splits)."]
+    if d.get("acc_source") == "speed":
+        lines.append("- Target: **no accelerometer**; the acceleration is dv/dt of the speed, a centred Savitzky-Golay "
+                     "derivative within each segment (docs/data.md, No accelerometer): b* = 0 by construction, kinematic "
+                     "frame, no acc-lag alignment.")
     if frame:
         est = (f"kappa = {_f(frame.get('kappa_hat'), '.3f')} +- {_f(frame.get('kappa_se'), '.3f')} (1 s.e.)"
                if frame.get("kappa_hat") is not None else "kappa not estimated")

@@ -151,7 +151,7 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     """Step 1: resolve the spec's "auto" keys from the data, validate against the spec, preprocess, cut the
     protocol's windows, warn early."""
     t0 = time.perf_counter()
-    check_options(drive, cfg.split, cfg.acc_frame)
+    check_options(drive, cfg.split, cfg.acc_frame, cfg.acc_lag)
     early = checks.fit_data_checks(drive, cfg, spec)  # data that no spec can fit is refused first
     drive, lag = align_acc(drive, cfg.acc_lag)
     resolution = resolve_spec(spec, drive)
@@ -176,6 +176,9 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     if drive.has("brk") and spec.brake.enabled and not np.any(drive.column("brk")[prep.splits.train] > 0):
         warnings.append("no braking in the training segment: the brake kernel is not identified (it stays 0)")
     notes = list(resolution.notes) + ([knots] if knots else [])
+    if drive.acc_derived:
+        notes.append("no accelerometer: the target is dv/dt of the speed (docs/data.md, No accelerometer); b* = 0 by "
+                     "construction (eq. 35 has nothing to estimate), kinematic frame, no acc-lag alignment")
     if lag.applied:
         notes.append(f"acc lags dv/dt by {lag.seconds:.2f} s (correlation {lag.corr_at_zero:.2f} at 0, {lag.corr_at_lag:.2f} "
                      f"at the lag): shifted back ({lag.how})")

@@ -153,8 +153,11 @@ def stage1_uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, infos:
         per_sample_b[t.start:t.stop] = t.b_star
     a = prep.acc_bar + per_sample_b  # the acceleration b* was estimated from
     seg = drive.frame["segment"].to_numpy()
-    b_reps = np.column_stack([bs.bias_replicates(a, drive.column("vel"), drive.dt, t.b_star, cells, draws, i, t.mask, seg)
-                              for i, t in enumerate(trips)])
+    if drive.acc_derived:  # a = dv/dt: b* = 0 by construction in every replicate, no bias uncertainty to carry
+        b_reps = np.zeros((int(replicates), len(trips)))
+    else:
+        b_reps = np.column_stack([bs.bias_replicates(a, drive.column("vel"), drive.dt, t.b_star, cells, draws, i, t.mask,
+                                                     seg) for i, t in enumerate(trips)])
     shifts = (b_reps - np.array([t.b_star for t in trips]))[:, cells.trip]
     pieces = bs.cell_pieces(regressors, ends, prep.acc_bar[ends], cells.of_end, cells.n, infos, weights)
     thetas = bs.replicate_thetas(pieces, draws, lam, shifts)
