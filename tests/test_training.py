@@ -280,3 +280,7 @@ def test_parallel_and_sequential_protocols_are_identical(tmp_path):
     for name in seq.values:
         assert np.array_equal(par.values[name], seq.values[name]), name
     assert not np.array_equal(seq.values["res_W3"], np.zeros_like(seq.values["res_W3"]))  # it did train
+    # 12 epochs at the paper's lr 2e-4 end while the monitor loss still falls: the run says so
+    from phvehicle.training.pipeline import CENSORED_FRACTION
+    censored = seq.selected_epoch >= CENSORED_FRACTION * cfg.max_epochs
+    assert censored == any("still falling" in w for w in seq.warnings) == any("still falling" in w for w in par.warnings)

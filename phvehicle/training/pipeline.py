@@ -36,6 +36,9 @@ from phvehicle.training.regressors import backbone_regressors
 from phvehicle.training.uncertainty import Stage1Uncertainty, stage1_uncertainty
 
 Log = Callable[[str], None]
+# A selected epoch in the last 5 % of the budget: the monitor loss was still falling when the budget ended
+# (the paper's patience of 80 never had a chance to fire), so the residual is cut short, not converged.
+CENSORED_FRACTION = 0.95
 
 
 @dataclass
@@ -330,6 +333,11 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     if rejected:
         s.warnings.append("the residual was rejected: no stage-2 epoch beat the backbone alone (epoch 0) on the "
                           "monitor segment, so the proposed model equals the structured FIR")
+        say(s.warnings[-1])
+    elif z is not None and selected >= CENSORED_FRACTION * cfg.max_epochs:
+        s.warnings.append(f"the residual's epoch selection chose epoch {selected} of its {cfg.max_epochs}: the monitor loss "
+                          "was still falling at the end of the budget, so the residual stopped before its monitor "
+                          "optimum (docs/diagnostics.md, selected_epoch)")
         say(s.warnings[-1])
 
     t0 = time.perf_counter()
