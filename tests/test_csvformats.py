@@ -384,6 +384,14 @@ def test_racechrono_units_and_channel_source_rows(tmp_path: Path) -> None:
     assert any("absolute time" in n for n in drive.notes)
 
 
+def test_quoted_preamble_field_spanning_lines_keeps_every_row(tmp_path: Path) -> None:
+    df = signals()
+    preamble = [*MOTEC_PREAMBLE[:2], '"Comment","wet track,', 'new tyres",,,"Session","2"', *MOTEC_PREAMBLE[2:]]
+    path = logger_file(tmp_path / "export.csv", df, preamble)
+    drive = load_drive(path, parse_column_map(MAP))
+    pd.testing.assert_frame_equal(drive.frame, reference(tmp_path, df), rtol=1e-7)
+
+
 def test_preamble_errors_name_physical_lines(tmp_path: Path) -> None:
     df = signals()
     path = logger_file(tmp_path / "export.csv", df, MOTEC_PREAMBLE)

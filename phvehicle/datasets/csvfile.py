@@ -310,23 +310,22 @@ def apply_units_row(header: Header, selected: dict[str, int], conversions: list[
 
 
 def read_table(path: Path, encoding: str, header: Header, selected: dict[str, int]) -> pd.DataFrame:
-    """Read the data lines; blank lines are kept as rows so that row i is CSV line header.skip + 1 + i."""
+    """Read the data lines; blank lines are kept as rows so that row i is CSV line header.skip + 1 + i.
+
+    After a preamble or a units row, pandas starts at the first data line itself: its `skiprows` counts
+    records, and a quoted field spanning lines in a preamble would shift every row by one.
+    """
     width = len(header.names)
+    options = dict(sep=header.sep, decimal=header.decimal, header=None, names=[f"c{i}" for i in range(width)],
+                   usecols=[f"c{i}" for i in sorted(set(selected.values()))], skip_blank_lines=False,
+                   skipinitialspace=True, index_col=False, engine="c")
     try:
-        return pd.read_csv(
-            path,
-            sep=header.sep,
-            decimal=header.decimal,
-            header=None,
-            names=[f"c{i}" for i in range(width)],
-            usecols=[f"c{i}" for i in sorted(set(selected.values()))],
-            skiprows=header.skip,
-            skip_blank_lines=False,
-            skipinitialspace=True,
-            index_col=False,
-            encoding=encoding,
-            engine="c",
-        )
+        if not header.line:
+            return pd.read_csv(path, skiprows=header.skip, encoding=encoding, **options)
+        with open(path, encoding=encoding, newline="") as fh:
+            for _ in range(header.skip):
+                fh.readline()
+            return pd.read_csv(fh, **options)
     except pd.errors.ParserError as exc:
         where = f"header line {header.skip}" if header.header_line == header.skip else \
             f"line {header.skip} (header line {header.header_line})"
