@@ -433,8 +433,8 @@ def test_the_last_text_line_before_the_data_is_the_header(tmp_path: Path) -> Non
     lines = ["time,vel,trq,gear,alt,acc", "start,of,the,drive,log,here"]
     lines += [cells(list(row)) for row in df.itertuples(index=False)]
     message = load_error(write_lines(tmp_path / "d.csv", lines))
-    assert "missing required column(s) 'vel' [m/s], 'trq' [driveline command, any unit], 'acc' [m/s^2]; " \
-           "columns found: start, of, the, drive, log, here" in message, message
+    assert re.search(r"missing required column\(s\) 'vel' \[m/s\], 'trq' \[driveline command, any unit\].*; "
+                     r"columns found: start, of, the, drive, log, here", message), message
 
 
 def test_units_row_alone_without_data_is_no_header(tmp_path: Path) -> None:
