@@ -188,3 +188,36 @@ def test_road_load_without_acc_lies_within_the_fit_with_accs_bootstrap_interval(
     ia, ic = unc.intervals["road_load_A_N"], unc.intervals["road_load_C_N_per_mps2"]
     assert ia.lo <= a_no <= ia.hi, (a_no, a_acc, ia)
     assert ic.lo <= c_no <= ic.hi, (c_no, c_acc, ic)
+
+
+def test_a_fleet_vehicle_reads_its_trips_through_the_same_loader(tmp_path, noacc_csv):
+    """`fleet` pools a vehicle's trips with `load_drive`: without acc each trip's target is dv/dt, and the
+    pooled drive keeps acc_source (b* = 0 for every trip); a vehicle mixing the two targets is refused."""
+    from phvehicle.fleet.inputs import Trip, Vehicle
+    from phvehicle.fleet.loading import load_vehicle
+
+    both = Vehicle("v", (Trip(noacc_csv / "noacc.csv"), Trip(noacc_csv / "acc.csv")))
+    drive, ranges = load_vehicle(both, "acc=none")
+    assert drive.acc_derived and len(ranges) == 2
+    np.testing.assert_allclose(drive.column("acc")[ranges[1].start:ranges[1].stop],
+                               load_drive(noacc_csv / "noacc.csv").column("acc"))
+    with pytest.raises(DataError, match="must share one target"):
+        load_vehicle(both, None)
+
+
+def test_real_ev_log_derived_target_follows_its_accelerometer():
+    """The BMW i3's 10 Hz speed (0.01 km/h resolution) differentiated on the 20 Hz grid against the car's own
+    accelerometer: correlation above 0.9, what docs/diagnostics.md expects of an accelerometer against dv/dt."""
+    from conftest import REAL
+
+    trip = REAL / "bmw_i3" / "TripA01.csv"
+    if not trip.is_file():
+        pytest.skip("the shared real logs are not here")
+    columns = "time=Time [s],vel=Velocity [km/h],trq=Motor Torque [Nm],alt=Elevation [m],brk=none,gear=none"
+    from phvehicle.datasets.io import parse_column_map
+
+    logged = load_drive(trip, parse_column_map(columns + ",acc=Longitudinal Acceleration [m/s^2]"))
+    derived = load_drive(trip, parse_column_map(columns + ",acc=none"))
+    assert derived.acc_derived and not logged.acc_derived and derived.n == logged.n
+    moving = logged.column("vel") > 1.0
+    assert np.corrcoef(logged.column("acc")[moving], derived.column("acc")[moving])[0, 1] > 0.9
