@@ -180,11 +180,12 @@ CASES: list[Case] = [
          Accept(), Accept(), GEAR7),  # fit: `gears = "auto"` learns a 7th kernel (flagged as weak)
     Case("gear 2.5", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", 2.5)),
          Reject("gear", 3002, "non-integer")),
-    Case("gear -1", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", -1)), Reject("gear", 3002, "outside 0..12")),
+    Case("gear -1 (reverse)", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", -1)), Accept(note="reversing")),
+    Case("gear -2", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", -2)), Reject("gear", 3002, "outside 0..12")),
     Case("gear 13", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", 13)), Reject("gear", 3002, "outside 0..12")),
     # speed
-    Case("negative speed (-5 m/s)", "speed", lambda d: plain(set_value(d, slice(300, 310), "vel", -5.0)),
-         Reject("vel", 302, "negative speed")),
+    Case("reversing (-5 m/s)", "speed", lambda d: plain(set_value(d, slice(300, 310), "vel", -5.0)),
+         Accept(note="reversing")),
     Case("negative speed noise (-0.2 m/s at standstill)", "speed",
          lambda d: plain(set_value(d, slice(0, 20), "vel", -0.2)), Accept(same=True, note="clipped small negative speed")),
     Case("absurd speed (500 m/s)", "speed", lambda d: plain(set_value(d, slice(300, 310), "vel", 500.0)),

@@ -55,7 +55,7 @@ TEXT = st.text(st.characters(blacklist_categories=("Cc", "Cs", "Zl", "Zp"), blac
 
 @st.composite
 def variants(draw, base: pd.DataFrame) -> Variant:
-    from phvehicle.datasets.checks import GEAR_INTEGER_TOL, MAX_ABS_VALUE, MAX_ACC_MPS2, MAX_ALTITUDE_M
+    from phvehicle.datasets.checks import GEAR_INTEGER_TOL, MAX_ABS_VALUE, MAX_ACC_MPS2, MAX_ALTITUDE_M, REVERSE_GEAR
     from phvehicle.datasets.schema import MAX_GEAR, MAX_SPEED_MPS, NEGATIVE_SPEED_NOISE
 
     n = len(base)
@@ -105,6 +105,8 @@ def variants(draw, base: pd.DataFrame) -> Variant:
         df = set_value(df, slice(start, start + length - 1), "gear", float(value))
         if abs(value - round(value)) > GEAR_INTEGER_TOL:
             return Variant(kind, df, expect=Reject("gear", start + 2, "non-integer"))
+        if value == REVERSE_GEAR:  # reverse: the rows are dropped, a note says so
+            return Variant(kind, df, expect=Accept(note="reversing"))
         if not 0 <= value <= MAX_GEAR:
             return Variant(kind, df, expect=Reject("gear", start + 2, "outside"))
         return Variant(kind, df)
@@ -114,8 +116,8 @@ def variants(draw, base: pd.DataFrame) -> Variant:
         df = set_value(df, slice(start, start + length - 1), "vel", float(value))
         if value > MAX_SPEED_MPS:
             return Variant(kind, df, expect=Reject("vel", start + 2, "above 100 m/s"))
-        if value < -NEGATIVE_SPEED_NOISE:
-            return Variant(kind, df, expect=Reject("vel", start + 2, "negative speed"))
+        if value < -NEGATIVE_SPEED_NOISE:  # reversing: the rows are dropped, a note says so
+            return Variant(kind, df, expect=Accept(note="reversing"))
         return Variant(kind, df, expect=Accept(note="clipped small negative speed" if value < 0 else ""))
     if kind == "huge":
         col = draw(st.sampled_from(["trq", "brk", "acc", "alt"]))

@@ -389,8 +389,9 @@ def test_drop_invalid_starts_new_segments(tmp_path: Path) -> None:
 def test_drop_invalid_keeps_original_line_numbers_in_later_errors(tmp_path: Path) -> None:
     df = generic()
     df.loc[5, "acc"] = np.nan
-    df.loc[40, "vel"] = -3.0
-    expect_error(write(tmp_path, df), "vel", 40, "negative speed", drop_invalid=True)
+    df["gear"] = df["gear"].astype(float)
+    df.loc[40, "gear"] = 2.5
+    expect_error(write(tmp_path, df), "gear", 40, "non-integer gear", drop_invalid=True)
 
 
 def test_drop_invalid_leaving_too_few_rows(tmp_path: Path) -> None:
@@ -485,10 +486,24 @@ def test_resample_does_not_bridge_dropped_rows(tmp_path: Path) -> None:
     assert counts == [2 * 100 - 1, 2 * 99 - 1]
 
 
-def test_negative_speed(tmp_path: Path) -> None:
+def test_reversing_rows_are_dropped_with_a_new_segment(tmp_path: Path) -> None:
+    """A parking manoeuvre (signed speed below -0.5 m/s, or gear -1) leaves the forward-motion model's data."""
     df = generic()
-    df.loc[20, "vel"] = -2.0
-    expect_error(write(tmp_path, df), "vel", 20, r"negative speed below -0.5 m/s", r"min -2")
+    df.loc[20:24, "vel"] = -2.0
+    df.loc[60:61, "gear"] = -1
+    drive = load_drive(write(tmp_path, df))
+    kept = np.setdiff1d(np.arange(len(df)), [20, 21, 22, 23, 24, 60, 61])
+    assert drive.n == kept.size
+    np.testing.assert_array_equal(drive.frame["vel"], df["vel"].to_numpy()[kept])
+    assert drive.frame["segment"].tolist() == [0] * 20 + [1] * 35 + [2] * (len(df) - 62)
+    note = next(n for n in drive.notes if "reversing" in n)
+    assert "speed below -0.5 m/s or gear -1" in note and f"7 row(s), first at line(s) {line(20)}" in note
+
+
+def test_mostly_negative_speed_is_a_sign_convention_error(tmp_path: Path) -> None:
+    df = generic()
+    df["vel"] = -df["vel"]
+    expect_error(write(tmp_path, df), "vel", None, r"sign convention flipped")
 
 
 def test_negative_speed_noise_is_clipped(tmp_path: Path) -> None:
@@ -502,7 +517,7 @@ def test_negative_speed_noise_is_clipped(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("value", "pattern"), [(2.5, r"non-integer gear .* first value 2\.5"),
                                                 (MAX_GEAR + 1, rf"gear outside 0\.\.{MAX_GEAR} .* first value 13"),
-                                                (-1, r"gear outside 0\.\.\d+ .* first value -1")])
+                                                (-2, r"gear outside 0\.\.\d+ .* first value -2")])
 def test_bad_gear(tmp_path: Path, value: float, pattern: str) -> None:
     df = generic().astype({"gear": float})
     df.loc[70, "gear"] = value

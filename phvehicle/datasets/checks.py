@@ -89,6 +89,43 @@ def handle_invalid(
     return {k: v[kept] for k, v in values.items()}, segment
 
 
+REVERSE_GEAR = -1  # the gear code of reverse in CAN gear signals; any other negative gear is refused
+MAX_REVERSE_SHARE = 0.5  # reversing in more of the moving rows than this: the speed's sign convention is flipped
+
+
+def drop_reverse(
+    values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows, notes: list[str]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Drop the rows where the car reverses (speed below -NEGATIVE_SPEED_NOISE, or gear REVERSE_GEAR): the
+    model is one of forward motion (eq. 18 with v >= 0), and a parking manoeuvre does not make a log bad.
+    Each dropped block starts a new segment, as with --drop-invalid. Refused when most moving rows reverse.
+    """
+    vel = values["vel"]
+    reverse = vel < -NEGATIVE_SPEED_NOISE
+    why = [f"speed below -{NEGATIVE_SPEED_NOISE:g} m/s"] if reverse.any() else []
+    if "gear" in values and np.any(values["gear"] == REVERSE_GEAR):
+        reverse |= values["gear"] == REVERSE_GEAR
+        why.append(f"gear {REVERSE_GEAR}")
+    if not reverse.any():
+        return values, segment
+    moving = np.abs(vel) > NEGATIVE_SPEED_NOISE
+    share = float(np.sum(reverse & moving)) / max(int(np.sum(moving)), 1)
+    if share > MAX_REVERSE_SHARE:
+        raise DataError(
+            f"{rows.source}: column 'vel': reversing ({' or '.join(why)}) in {share:.0%} of the moving rows, "
+            f"{rows.lines(reverse)}, min speed {vel.min():.4g}; is the speed's sign convention flipped? "
+            f"The model needs forward speed >= 0"
+        )
+    keep = np.flatnonzero(~reverse)
+    notes.append(
+        f"{rows.source}: column 'vel': reversing ({' or '.join(why)}) in {rows.lines(reverse)}; dropped (the "
+        f"model is one of forward motion), each dropped block starts a new segment"
+    )
+    rows.kept = rows.kept[keep]
+    breaks = np.concatenate([[0], np.cumsum((np.diff(keep) > 1) | (np.diff(segment[keep]) != 0))]) if keep.size else keep
+    return {k: v[keep] for k, v in values.items()}, breaks.astype(np.int64)
+
+
 def check_values(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) -> None:
     """Units and ranges of vel, gear, brk and acc (clips sensor noise in place)."""
     if values["vel"].size == 0:
@@ -136,12 +173,6 @@ def _check_speed(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) ->
         raise DataError(
             f"{rows.source}: column 'vel': speed above {MAX_SPEED_MPS:g} m/s in {rows.lines(fast)}, "
             f"max {vel.max():.4g}: looks like km/h; state the unit with --columns vel=<file column>:kmh"
-        )
-    reverse = vel < -NEGATIVE_SPEED_NOISE
-    if reverse.any():
-        raise DataError(
-            f"{rows.source}: column 'vel': negative speed below -{NEGATIVE_SPEED_NOISE:g} m/s in "
-            f"{rows.lines(reverse)}, min {vel.min():.4g}; the model needs forward speed >= 0"
         )
     noise = vel < 0
     if noise.any():
