@@ -515,6 +515,25 @@ def test_negative_speed_noise_is_clipped(tmp_path: Path) -> None:
     assert f"first at line(s) {line(20)}, {line(21)}" in note
 
 
+def test_gear_letters_park_neutral_reverse(tmp_path: Path) -> None:
+    """A transmission position signal: P and N are neutral (0), R is reverse (its rows are dropped)."""
+    df = generic()
+    df["gear"] = df["gear"].astype(str)
+    df.loc[0:9, "gear"] = "P"
+    df.loc[100:104, "gear"] = "n"
+    df.loc[150:152, "gear"] = "R"
+    drive = load_drive(write(tmp_path, df))
+    kept = np.setdiff1d(np.arange(len(df)), [150, 151, 152])
+    assert drive.n == kept.size
+    gear = drive.frame["gear"].to_numpy()
+    assert (gear[:10] == 0).all() and (gear[100:105] == 0).all()
+    np.testing.assert_array_equal(gear[10:100], df["gear"].to_numpy()[10:100].astype(float))
+    assert any("gear letters N, P, R read as" in n and "18 row(s)" in n for n in drive.notes)
+    assert any("reversing (gear -1)" in n for n in drive.notes)
+    df.loc[50, "gear"] = "D"
+    expect_error(write(tmp_path, df), "gear", 50, r"first bad value 'D'", r"a drive position such as 'D' names no gear")
+
+
 @pytest.mark.parametrize(("value", "pattern"), [(2.5, r"non-integer gear .* first value 2\.5"),
                                                 (MAX_GEAR + 1, rf"gear outside 0\.\.{MAX_GEAR} .* first value 13"),
                                                 (-2, r"gear outside 0\.\.\d+ .* first value -2")])

@@ -351,19 +351,43 @@ def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, 
             where = f"{src}: column {label(canon, header.names[pos])}"
             values[canon] = parse_stamps(text, present, where, header.skip + 1, [] if notes is None else notes)
             continue
+        if canon == "gear":
+            text = _gear_letters(text, f"{src}: column {label(canon, header.names[pos])}", notes)
         if header.sep != ",":
             text = text.str.replace(",", ".", regex=False)
         num = pd.to_numeric(text, errors="coerce")
         bad = (num.isna() & text.notna() & ~text.str.lower().isin(NAN_TOKENS)).to_numpy(dtype=bool)
         if bad.any():
             first = text[bad].iloc[0]
-            hint = f"; a time column holds numbers or text time stamps: {ACCEPTED_STAMPS}" if canon == "time" else ""
+            hint = {"time": f"; a time column holds numbers or text time stamps: {ACCEPTED_STAMPS}",
+                    "gear": GEAR_TEXT_HINT}.get(canon, "")
             raise DataError(
                 f"{src}: column {label(canon, header.names[pos])}: non-numeric text in "
                 f"{first_rows(bad, offset=header.skip + 1)}; first bad value {first!r}{hint}"
             )
         values[canon] = num.to_numpy(dtype=np.float64, na_value=np.nan)
     return values
+
+
+# Gear letters of a transmission's position signal: park and neutral carry no gear (0), reverse is the
+# reverse code that `checks.drop_reverse` drops. A drive position (D, S, M) names no gear ratio.
+GEAR_LETTERS = {"n": "0", "p": "0", "r": "-1"}
+GEAR_TEXT_HINT = ("; a gear column holds integers (0 = neutral, -1 = reverse) or the letters N, P (neutral) and R "
+                  "(reverse); a drive position such as 'D' names no gear: map a gear-number column, derive gears "
+                  "from engine speed (--columns rpm=<file column>) or declare gear=none")
+
+
+def _gear_letters(text: pd.Series, where: str, notes: list[str] | None) -> pd.Series:
+    """N and P read as 0, R as -1 (GEAR_LETTERS), with a note; anything else is left for the numeric check."""
+    key = text.str.casefold()
+    letters = key.isin(list(GEAR_LETTERS)).to_numpy(dtype=bool)
+    if not letters.any():
+        return text
+    if notes is not None:
+        found = ", ".join(sorted({str(t).upper() for t in text[letters]}))
+        notes.append(f"{where}: gear letters {found} read as N, P -> 0 (neutral), R -> -1 (reverse, whose rows are "
+                     f"dropped) in {int(letters.sum())} row(s)")
+    return text.mask(letters, key.map(GEAR_LETTERS))
 
 
 def _is_stamp(value: str) -> bool:
