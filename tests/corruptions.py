@@ -143,7 +143,9 @@ CASES: list[Case] = [
          Reject("vel", None, "appears 2 times")),
     # text in numeric columns
     Case("text in vel", "text", lambda d: plain(set_value(d, 100, "vel", "abc")), Reject("vel", 102, "non-numeric")),
-    Case("text in gear", "text", lambda d: plain(set_value(d, 3000, "gear", "N")), Reject("gear", 3002, "non-numeric")),
+    Case("text in gear (drive position D)", "text", lambda d: plain(set_value(d, 3000, "gear", "D")),
+         Reject("gear", 3002, "non-numeric")),
+    Case("gear letter N (neutral)", "text", lambda d: plain(set_value(d, 3000, "gear", "N")), Accept(note="gear letters N")),
     Case("clock time in time", "text", lambda d: plain(set_value(d, 10, "time", "00:00:10")), Reject("time", 12)),
     Case("number with unit in acc", "text", lambda d: plain(set_value(d, 50, "acc", "0.3 m/s2")), Reject("acc", 52)),
     # NaN and inf
