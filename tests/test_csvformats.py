@@ -465,3 +465,23 @@ def test_inspect_reads_a_logger_export_and_refuses_a_unit_conflict(tmp_path: Pat
     assert err.count("\n") == 1 and "column 'Ground Speed [mph]' (header line 11) says 'mph' in its name, but the " \
                                       "units row (line 12) says 'km/h'" in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv", "export.csv"]
+
+
+def test_bracketed_qualifiers_are_names_not_units(tmp_path: Path) -> None:
+    """'Time (UTC)' with ISO stamps, 'Speed (GPS)' in m/s, 'Torque (ECU)': no unit in the header, SI assumed;
+    a km/h speed so named is still caught, and an unknown bracketed unit is still an error."""
+    df = signals()
+    stamps = (pd.Timestamp("2024-05-01T10:00:00Z") + pd.to_timedelta(df["time"], unit="s")).dt.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    lines = ["Time (UTC),Speed (GPS),Torque (ECU),Gear,Altitude [m],AccX [m/s^2]"]
+    lines += [cells([t, v, q, int(g), a, x]) for t, v, q, g, a, x in zip(stamps, df.vel, df.trq, df.gear, df.alt, df.acc)]
+    path = write_lines(tmp_path / "qualified.csv", lines)
+    cols = "time=Time (UTC),vel=Speed (GPS),trq=Torque (ECU),gear=Gear,alt=Altitude [m],acc=AccX [m/s^2],brk=none"
+    drive = load_drive(path, parse_column_map(cols))
+    ref = reference(tmp_path, df)
+    np.testing.assert_allclose(drive.frame["vel"], ref["vel"], rtol=1e-6)
+    conv = {c.column: c for c in drive.conversions}
+    assert conv["vel"].source == "assumed" and conv["vel"].factor == 1.0 and conv["time"].source == "assumed"
+    kmh = [cells([t, v * 3.6 + 60, q, int(g), a, x]) for t, v, q, g, a, x in zip(stamps, df.vel, df.trq, df.gear, df.alt, df.acc)]
+    assert "km/h" in load_error(write_lines(tmp_path / "kmh.csv", [lines[0], *kmh]), cols)
+    bad = write_lines(tmp_path / "furlong.csv", [lines[0].replace("(GPS)", "(furlong/h)"), *lines[1:]])
+    assert "unknown unit 'furlong/h'" in load_error(bad, cols.replace("(GPS)", "(furlong/h)"))

@@ -96,10 +96,17 @@ def known_units(quantity: str | None = None) -> str:
     return "; ".join(f"{', '.join(names)} ({q})" for q, names in groups.items())
 
 
+# Bracketed words of logger channel names that qualify a channel but are no unit: its time reference or its
+# source ('Time (UTC)', 'Speed (GPS)', 'Engine Torque (ECU)'). A channel so named has no unit in its header.
+QUALIFIERS = frozenset({"utc", "gmt", "local", "gps", "gnss", "can", "obd", "obd2", "obdii", "ecu", "imu", "raw",
+                        "filtered", "est", "estimated", "calc", "calculated"})
+
+
 def split_header_unit(name: str) -> tuple[str, str | None]:
-    """'Velocity [km/h]' -> ('Velocity', 'km/h'); 'vx(m/s)' -> ('vx', 'm/s'); 'Speed' -> ('Speed', None)."""
+    """'Velocity [km/h]' -> ('Velocity', 'km/h'); 'vx(m/s)' -> ('vx', 'm/s'); 'Speed' -> ('Speed', None);
+    'Time (UTC)' -> ('Time (UTC)', None): a QUALIFIERS word is part of the name, not a unit."""
     m = _BRACKETED.match(name.strip())
-    if m and m.group("base"):
+    if m and m.group("base") and normalise_unit(m.group("unit")).casefold() not in QUALIFIERS:
         return m.group("base"), m.group("unit").strip()
     return name.strip(), None
 
