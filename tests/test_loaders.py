@@ -422,6 +422,31 @@ def test_time_duplicate(tmp_path: Path) -> None:
     expect_error(write(tmp_path, df), "time", 40, "not strictly increasing")
 
 
+def test_clock_set_back_starts_a_new_segment(tmp_path: Path) -> None:
+    """A clock reset (time jumps back by more than a gap would skip forward) is a segment break, not an error;
+    a step back of one sample is still an unsorted file."""
+    df = generic()
+    df.loc[100:, "time"] = df.loc[100:, "time"] - 200.0
+    drive = load_drive(write(tmp_path, df))
+    assert drive.n == len(df)
+    assert drive.frame["segment"].tolist() == [0] * 100 + [1] * (len(df) - 100)
+    np.testing.assert_array_equal(drive.frame["vel"], df["vel"].to_numpy())
+    note = next(n for n in drive.notes if "clock set back" in n)
+    assert f"first at line(s) {line(100)}" in note and "by up to 199.9 s" in note  # 200 s less one 0.05 s step
+
+
+def test_exactly_repeated_rows_are_dropped(tmp_path: Path) -> None:
+    """A record written twice (time and every value equal) is dropped with a note; a repeated time with other
+    values is still refused (test_time_duplicate)."""
+    df = generic()
+    twice = pd.concat([df.iloc[:41], df.iloc[40:41], df.iloc[41:]], ignore_index=True)
+    drive = load_drive(write(tmp_path, twice))
+    ref = load_drive(write(tmp_path, df, name="ref.csv"))
+    pd.testing.assert_frame_equal(drive.frame, ref.frame)
+    note = next(n for n in drive.notes if "repeat the previous row" in n)
+    assert f"dropped 1 row(s)" in note and f"first at line(s) {line(41)}" in note
+
+
 def test_time_unsorted(tmp_path: Path) -> None:
     df = generic()
     df.loc[[60, 61], "time"] = df.loc[[61, 60], "time"].to_numpy()

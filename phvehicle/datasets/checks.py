@@ -89,6 +89,24 @@ def handle_invalid(
     return {k: v[kept] for k, v in values.items()}, segment
 
 
+def drop_repeated(
+    values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows, notes: list[str]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Drop a row that repeats the previous one exactly, time included (a logger writing a record twice): it
+    carries no sample. A repeated time with other values stays an error (`clock.check_time`)."""
+    if "time" not in values or values["time"].size < 2:
+        return values, segment
+    same = np.logical_and.reduce([(v[1:] == v[:-1]) | (np.isnan(v[1:]) & np.isnan(v[:-1])) for v in values.values()])
+    repeat = np.concatenate([[False], same])
+    if not repeat.any():
+        return values, segment
+    notes.append(f"{rows.source}: dropped {int(repeat.sum())} row(s) that repeat the previous row exactly "
+                 f"(time and every column read; {rows.lines(repeat)})")
+    keep = np.flatnonzero(~repeat)
+    rows.kept = rows.kept[keep]
+    return {k: v[keep] for k, v in values.items()}, segment[keep]
+
+
 REVERSE_GEAR = -1  # the gear code of reverse in CAN gear signals; any other negative gear is refused
 MAX_REVERSE_SHARE = 0.5  # reversing in more of the moving rows than this: the speed's sign convention is flipped
 

@@ -140,7 +140,8 @@ def check_time(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows,
                 notes: list[str]) -> tuple[np.ndarray, bool]:
     """Check a timed file's clock (docs/data.md, "Rates"); return its segments and whether it needs `regrid`.
 
-    Time must increase strictly. The median step gives the file's rate, which must lie in 5-200 Hz. A step
+    Time must increase strictly, except where the clock is set back by more than SEGMENT_GAP_FACTOR median
+    steps (a new segment). The median step gives the file's rate, which must lie in 5-200 Hz. A step
     longer than SEGMENT_GAP_FACTOR median steps starts a new segment. A 20 Hz file with regular steps is
     used as is; any other is brought onto the grid.
     """
@@ -148,19 +149,29 @@ def check_time(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows,
         return segment, False
     t = values["time"]
     step = np.diff(t)
-    backwards = np.concatenate([[False], step <= 0])
+    inner = segment[1:] == segment[:-1]
+    forward = inner & (step > 0)
+    median = float(np.median(step[forward])) if forward.any() else 0.0
+    # a clock set back (an RTC corrected by GNSS, a logger restart) jumps back by more than a gap would
+    # skip forward; a shorter step back is an unsorted or duplicated row
+    reset = (step < 0) & (-step > SEGMENT_GAP_FACTOR * median) if median > 0 else np.zeros_like(step, dtype=bool)
+    backwards = np.concatenate([[False], (step <= 0) & ~reset])
     if backwards.any():
         raise DataError(
             f"{rows.source}: column 'time': not strictly increasing (duplicate or unsorted time) in "
             f"{rows.lines(backwards)}; sort the file and remove duplicate rows"
         )
+    if reset.any():
+        cut = np.concatenate([[False], reset])
+        notes.append(f"{rows.source}: column 'time': clock set back in {rows.lines(cut)} (the rows after each "
+                     f"reset), by up to {-step[reset].min():.4g} s; each reset starts a new segment")
+        segment = segment + np.cumsum(cut)
+        inner = segment[1:] == segment[:-1]
     if t[0] > EPOCH_S:
         notes.append(f"{rows.source}: column 'time': absolute time (starts at {t[0]:.6g} s, epoch seconds); "
                      "the time origin is dropped")
-    inner = segment[1:] == segment[:-1]
     if not inner.any():
         return segment, False
-    median = float(np.median(step[inner]))
     _check_rate(median, step, inner, rows)
     cut = np.concatenate([[False], inner & (step > SEGMENT_GAP_FACTOR * median)])
     if cut.any():

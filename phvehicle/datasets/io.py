@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from . import derived_acc, units
-from .checks import Rows, check_units, check_values, drop_reverse, handle_invalid
+from .checks import Rows, check_units, check_values, drop_repeated, drop_reverse, handle_invalid
 from .clock import check_time, regrid
 from .columns import NONE, check_column_map, parse_column_map, select_columns
 from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
@@ -205,6 +205,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     rows = Rows(src, n, header.skip + 1, np.arange(n))
     values, segment = handle_invalid(values, rows, opts.drop_invalid, notes)
     values, segment = drop_reverse(values, segment, rows, notes)
+    values, segment = drop_repeated(values, segment, rows, notes)
     check_values(values, rows, notes)
     segment, needs_regrid = check_time(values, segment, rows, notes)
     check_units(values, segment, rows)
