@@ -586,6 +586,16 @@ def test_brake_rounding_noise_is_clipped(tmp_path: Path) -> None:
     assert load_drive(write(tmp_path, df)).frame["brk"].min() == 0.0
 
 
+def test_brake_that_never_reads_zero_gets_a_note(tmp_path: Path) -> None:
+    """A zero offset of the brake sensor (+0.5 on a 12.5 maximum) acts like a constant brake force: noted."""
+    df = generic()
+    clean = load_drive(write(tmp_path, df))
+    assert not any("never reads 0" in n for n in clean.notes)
+    df["brk"] = df["brk"] + 0.5
+    note = next(n for n in load_drive(write(tmp_path, df)).notes if "never reads 0" in n)
+    assert "'brk'" in note and "below 0.5 (4% of the largest value)" in note
+
+
 def test_brake_zero_noise_is_clipped_with_a_note(tmp_path: Path) -> None:
     """A pressure sensor's zero error around a released brake: within 2 % of the largest value (12.5)."""
     df = generic()

@@ -42,6 +42,8 @@ GEAR_INTEGER_TOL = 1e-6
 # by accuracy class in % of span (EN 837-1: 0.1-4; 1-2.5 for the common industrial and vehicle sensors),
 # and a log's largest value is below the span, so 2 % of it is inside that band (assumed, not measured).
 BRAKE_ZERO_NOISE = 0.02
+# A released brake is the most common state of a drive, so the brake's low percentile is its released level
+RELEASED_PERCENTILE = 5.0
 
 
 @dataclass
@@ -237,6 +239,14 @@ def _check_brake(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) ->
             f"{BRAKE_ZERO_NOISE:.0%} of the largest value: the sensor's zero error) to 0 in {rows.lines(noise)}"
         )
     values["brk"] = np.maximum(brk, 0.0)
+    floor = float(np.percentile(values["brk"], RELEASED_PERCENTILE)) if brk.size else 0.0
+    if floor > tol:
+        notes.append(
+            f"{rows.source}: column 'brk': the brake never reads 0: {RELEASED_PERCENTILE:g} % of the rows are at or "
+            f"below {floor:.4g} ({floor / top:.0%} of the largest value), beyond the sensor's zero noise; the brake "
+            "channel reads a constant level as a constant braking force, which moves the road load A: if the "
+            "sensor has a zero offset, subtract it from the column"
+        )
 
 
 def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) -> None:
