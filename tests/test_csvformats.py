@@ -485,3 +485,19 @@ def test_bracketed_qualifiers_are_names_not_units(tmp_path: Path) -> None:
     assert "km/h" in load_error(write_lines(tmp_path / "kmh.csv", [lines[0], *kmh]), cols)
     bad = write_lines(tmp_path / "furlong.csv", [lines[0].replace("(GPS)", "(furlong/h)"), *lines[1:]])
     assert "unknown unit 'furlong/h'" in load_error(bad, cols.replace("(GPS)", "(furlong/h)"))
+
+
+def test_logger_export_with_gear_letters_in_the_data_rows(tmp_path: Path) -> None:
+    """A MoTeC-like export whose gear channel writes 'N' between numbers: the data block is still found
+    (a few short status codes among numbers are data), and the letters are read as gears."""
+    df = signals()
+    gear = ["N" if i < 20 else "3" for i in range(len(df))]
+    lines = ['"Format","MoTeC CSV File"', '"Venue","Test"', "", '"Time","Speed","Torque","Gear","Altitude","AccX"',
+             '"s","km/h","Nm","","m","m/s^2"', ""]
+    lines += [cells([t, v * 3.6, q, g, a, x]) for t, v, q, g, a, x in zip(df.time, df.vel, df.trq, gear, df.alt, df.acc)]
+    drive = load_drive(write_lines(tmp_path / "motec.csv", lines),
+                       parse_column_map("time=Time,vel=Speed,trq=Torque,gear=Gear,alt=Altitude,acc=AccX,brk=none"))
+    assert drive.n == len(df)
+    np.testing.assert_allclose(drive.frame["vel"], df.vel, rtol=1e-6)
+    assert (drive.frame["gear"].iloc[:20] == 0).all() and (drive.frame["gear"].iloc[20:] == 3).all()
+    assert any("gear letters N" in n for n in drive.notes)

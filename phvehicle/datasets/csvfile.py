@@ -28,6 +28,10 @@ ENCODINGS = ("utf-8-sig", "latin-1")  # latin-1 decodes any byte string: the las
 HEAD_LINES = 2000  # a preamble and header are looked for in this many first lines
 BLOCK = 3  # the data starts at a data line followed by this many more (blank lines between them allowed)
 MAX_UNIT_CHARS = 16  # an entry of a units row is short ('km/h', 'm/s/s', '1/min')
+# A data row may hold a few short status codes among its numbers (a gear letter 'N', 'ON'/'OFF'); a header
+# or units row is mostly text
+MAX_CODE_CHARS = 3
+MAX_CODE_SHARE = 0.25
 # units of logger channels that pass through (commands, temperatures, ...): they mark a units row too
 OTHER_UNITS = frozenset({"%", "rpm", "1/min", "nm", "n.m", "n m", "kpa", "mpa", "pa", "bar", "mbar", "psi", "deg",
                          "°", "°c", "degc", "°f", "v", "mv", "a", "hz", "n", "kn", "kw", "w", "l", "l/h", "lambda",
@@ -200,9 +204,10 @@ def _number(text: str, sep: str) -> bool:
 
 
 def _kind(fields: list[str], sep: str) -> str:
-    """'data' (numbers, time stamps, missing), 'empty' (only missing), 'text' (no number, no missing token)
-    or 'mixed'."""
+    """'data' (numbers, time stamps, missing, and a few status codes), 'empty' (only missing), 'text' (no
+    number, no missing token) or 'mixed'."""
     num = text = missing = 0
+    codes = True
     for f in fields:
         if not f:
             continue
@@ -212,8 +217,11 @@ def _kind(fields: list[str], sep: str) -> str:
             num += 1
         else:
             text += 1
+            codes = codes and len(f) <= MAX_CODE_CHARS
     if not text:
         return "data" if num else "empty"
+    if codes and MAX_CODE_SHARE * (num + text) >= text and num:  # a gear letter 'N', a status 'ON' among numbers
+        return "data"
     return "text" if not num and not missing else "mixed"
 
 
