@@ -20,6 +20,7 @@ from .checks import Rows, check_units, check_values, drop_repeated, drop_reverse
 from .clock import check_time, regrid
 from .columns import NONE, check_column_map, parse_column_map, select_columns
 from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
+from .multirate import fill_multirate
 from .schema import ABSENT_MEANING, ALT_WINDOW_COLUMNS, DT, GENERIC_COLUMNS, TRUTH_PREFIX, DataError, Drive, Trip
 
 __all__ = ["load_drive", "parse_column_map"]
@@ -203,6 +204,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
             f"{src}: {n} data row(s), fewer than min_samples={opts.min_samples} (the model's history window)"
         )
     rows = Rows(src, n, header.skip + 1, np.arange(n))
+    values = fill_multirate(values, rows, notes)
     values, segment = handle_invalid(values, rows, opts.drop_invalid, notes)
     values, segment = drop_reverse(values, segment, rows, notes)
     values, segment = drop_repeated(values, segment, rows, notes)
