@@ -71,9 +71,9 @@ def variants(draw, base: pd.DataFrame) -> Variant:
         token = draw(st.sampled_from(["nan", "NaN", "inf", "-inf", "", "NA", "null", "-nan"]))
         df = set_value(df, slice(start, start + length - 1), col, token)
         if draw(st.booleans()):
-            inner = 0 < start and start + length < n
+            inner = 0 < start and start + length < n  # a timed file: up to 3 missing samples are bridged
             return Variant(kind, df, args=["--drop-invalid"], expect=Accept(note=f"dropped {length} rows"),
-                           segments=2 if inner else 1)
+                           segments=2 if inner and length > 3 else 1)
         return Variant(kind, df, expect=Reject(col, start + 2, "NaN/inf"))
     if kind == "time_order":
         row = draw(st.integers(1, n - 1))

@@ -271,7 +271,7 @@ def test_unknown_unit_in_units_row_lists_known_ones(tmp_path: Path) -> None:
                           ["s", "furlong/h", "Nm", "", "m", "m/s^2"])
     message = load_error(path)
     assert "column 'vel' (file column 'vel [furlong/h]'): unknown unit 'furlong/h' for vel (speed); known units: " \
-           "m/s, km/h, mph, ft/s (speed)" in message, message
+           "m/s, km/h, mph, ft/s, kn (speed)" in message, message
 
 
 # --------------------------------------------------------------------------------------------------

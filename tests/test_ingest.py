@@ -14,7 +14,7 @@ import pytest
 from phvehicle.datasets.gears import assign_gears, gear_ratios
 from phvehicle.datasets.io import load_drive, parse_column_map
 from phvehicle.datasets.schema import DataError
-from phvehicle.datasets.units import FOOT, G0, KMH, MPH
+from phvehicle.datasets.units import FOOT, G0, KMH, KNOT, MPH
 
 from conftest import REAL  # noqa: E402
 
@@ -58,6 +58,36 @@ def test_header_units_semicolon_latin1_crlf_are_converted(tmp_path: Path) -> Non
     assert any("not valid UTF-8, decoded as Latin-1" in note for note in drive.notes)
 
 
+def test_phone_app_export_knots_milli_g_and_dashes(tmp_path: Path) -> None:
+    """A phone OBD app's export (like Torque Pro): 'Device Time' stamps, '(Meters/second)', knots, milli-g,
+    and '-' where a channel had no reading in a row (--drop-invalid bridges the scattered rows)."""
+    df = drive_frame(rate=10.0)
+    stamps = pd.Timestamp("2016-06-18 15:12:31") + pd.to_timedelta(df.time, unit="s")
+    speed = (df.vel / KNOT).round(4).astype(object)
+    speed[3::7] = "-"
+    body = pd.DataFrame({"Device Time": stamps.dt.strftime("%d-%b-%Y %H:%M:%S.%f").str[:-3],
+                         "GPS Speed (Meters/second)": df.vel, "Speed (GPS)(knots)": speed,
+                         "Torque(Nm)": df.trq, "Acceleration Sensor(X axis)(mg)": df.acc / G0 * 1e3,
+                         "Altitude": df.alt})
+    path = tmp_path / "trackLog.csv"
+    body.to_csv(path, index=False)
+    columns = ("time=Device Time,vel=Speed (GPS)(knots),trq=Torque(Nm),acc=Acceleration Sensor(X axis)(mg),"
+               "alt=Altitude")
+    with pytest.raises(DataError, match=r"column 'vel': NaN/inf or empty value in 57 row\(s\), first at line\(s\) 5, 12,"):
+        load_drive(path, parse_column_map(columns))
+    drive = load_drive(path, parse_column_map(columns), drop_invalid=True)
+    assert drive.frame["segment"].nunique() == 1
+    reference = load_drive(path, parse_column_map(columns.replace("Speed (GPS)(knots)", "GPS Speed (Meters/second)")))
+    assert drive.n == reference.n
+    for name in ("vel", "acc"):  # the bridged rows are interpolated: close, not equal
+        error = np.sqrt(np.mean((drive.column(name) - reference.column(name)) ** 2))
+        assert error < 1e-3 * np.std(reference.column(name)), (name, error)
+    described = {c.column: c.describe() for c in drive.conversions}
+    assert described["vel"] == "vel <- 'Speed (GPS)(knots)' [knots, header]: x 0.514444 -> m/s"
+    assert described["acc"] == "acc <- 'Acceleration Sensor(X axis)(mg)' [mg, header]: x 0.00980665 -> m/s^2"
+    assert {c.column: c.describe() for c in reference.conversions}["vel"].endswith("[Meters/second, header]: already SI")
+
+
 def test_unit_without_brackets_name_matches_and_stated_unit(tmp_path: Path) -> None:
     """`vel=Velocity` finds 'Velocity (MPH)'; 'AccX Gs' is in g; a stated unit wins over none."""
     df = drive_frame()
@@ -98,7 +128,7 @@ def test_hash_header_line_with_comments_before_it(tmp_path: Path) -> None:
 @pytest.mark.parametrize("header, columns, pattern", [
     ("Speed [furlong/h]", "vel=Speed [furlong/h]",
      r"column 'vel' \(file column 'Speed \[furlong/h\]'\): unknown unit 'furlong/h' for vel \(speed\); known units: "
-     r"m/s, km/h, mph, ft/s \(speed\)"),
+     r"m/s, km/h, mph, ft/s, kn \(speed\)"),
     ("Speed [s]", "vel=Speed [s]", r"unit 's' is a unit of time, but vel is a speed"),
 ])
 def test_unknown_header_unit_is_one_line_error(tmp_path: Path, header: str, columns: str, pattern: str) -> None:
@@ -229,6 +259,15 @@ def test_gear_clusters_from_ratios_alone() -> None:
     ratios = gear_ratios(rpm / v)
     np.testing.assert_allclose(ratios, true, rtol=0.005)
     assert np.mean(assign_gears(v, rpm, ratios, np.zeros(5000)) == g + 1) > 0.999
+
+
+def test_one_exact_ratio_is_one_gear() -> None:
+    """A single-speed car's motor speed (or a noiseless ratio) fills one histogram bin at the edge: still a gear."""
+    v = np.random.default_rng(1).uniform(3, 30, 3000)
+    for rpm in (v * 120.0, np.round(v * 900.0)):
+        ratios = gear_ratios(rpm / v)
+        assert ratios.size == 1
+        assert np.mean(assign_gears(v, rpm, ratios, np.zeros(v.size)) == 1) == 1.0
 
 
 def test_declared_gear_none_with_rpm_derives_nothing(tmp_path: Path) -> None:

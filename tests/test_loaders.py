@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from phvehicle.datasets.io import load_drive, parse_column_map
@@ -372,8 +372,26 @@ def test_nan_and_inf(tmp_path: Path) -> None:
                  r"--drop-invalid")
 
 
-def test_drop_invalid_starts_new_segments(tmp_path: Path) -> None:
+def test_drop_invalid_rows_of_a_timed_file_are_time_gaps(tmp_path: Path) -> None:
+    """With a time column a dropped block is a gap: up to 3 missing samples bridged, 4 or more a new segment."""
     df = generic()
+    df.loc[[30, 31], "acc"] = np.nan
+    df.loc[50, "trq"] = np.inf
+    df.loc[120:123, "vel"] = np.nan  # 4 rows: a step of 5 sample steps
+    drive = load_drive(write(tmp_path, df), drop_invalid=True)
+    assert drive.frame["segment"].value_counts().sort_index().tolist() == [120, len(df) - 124]
+    kept = np.setdiff1d(np.arange(124, len(df)), [])
+    np.testing.assert_allclose(drive.frame["vel"].to_numpy()[120:], df["vel"].to_numpy()[kept])
+    inside = drive.frame["vel"].to_numpy()[29:33]  # bridged linearly between rows 29 and 32
+    np.testing.assert_allclose(np.diff(inside), np.diff(inside)[0], atol=1e-9)
+    note = next(n for n in drive.notes if "dropped" in n)
+    assert re.search(r"dropped 7 rows with NaN/inf \(7 row\(s\), first at line\(s\) 32, 33, 52", note)
+    assert "a dropped block is a time gap" in note
+    assert any("gap(s) longer than 4 sample steps" in n and "first at line(s) 126" in n for n in drive.notes)
+
+
+def test_drop_invalid_without_time_starts_new_segments(tmp_path: Path) -> None:
+    df = generic().drop(columns="time")
     df.loc[[30, 31], "acc"] = np.nan
     df.loc[50, "trq"] = np.inf
     drive = load_drive(write(tmp_path, df), drop_invalid=True)
@@ -383,7 +401,17 @@ def test_drop_invalid_starts_new_segments(tmp_path: Path) -> None:
     np.testing.assert_array_equal(drive.frame["vel"], df["vel"].to_numpy()[kept])
     np.testing.assert_allclose(drive.frame["time"], np.arange(drive.n) * DT)
     note = next(n for n in drive.notes if "dropped" in n)
-    assert re.search(r"dropped 3 rows with NaN/inf \(3 row\(s\), first at line\(s\) 32, 33, 52", note)
+    assert note.endswith("each dropped block starts a new segment")
+
+
+def test_a_lone_dash_is_a_missing_value(tmp_path: Path) -> None:
+    """A logger app's "no reading" ('-', Torque Pro) is missing, not text: the NaN rule, or --drop-invalid."""
+    df = generic().astype({"vel": object})
+    df.loc[[40, 90], "vel"] = "-"
+    df.loc[60, "vel"] = "--"
+    expect_error(write(tmp_path, df), "vel", 40, r"NaN/inf or empty value in 3 row\(s\)")
+    drive = load_drive(write(tmp_path, df), drop_invalid=True)
+    assert drive.frame["segment"].nunique() == 1 and drive.n == len(df)
 
 
 def test_drop_invalid_keeps_original_line_numbers_in_later_errors(tmp_path: Path) -> None:
@@ -402,17 +430,19 @@ def test_drop_invalid_leaving_too_few_rows(tmp_path: Path) -> None:
 
 @given(st.sets(st.integers(min_value=0, max_value=199), max_size=40))
 @settings(max_examples=30, deadline=None)
-def test_drop_invalid_segments_are_the_kept_blocks(bad: set[int]) -> None:
+def test_drop_invalid_segments_split_at_long_dropped_blocks(bad: set[int]) -> None:
+    """A 10 Hz file: a run of 4 or more dropped rows (a step over 4 sample steps) starts a segment."""
     df = generic()
+    df["time"] = np.arange(len(df)) * 0.1
     df.loc[sorted(bad), "vel"] = np.nan
-    keep = np.ones(len(df), dtype=bool)
-    keep[list(bad)] = False
-    blocks = int(keep[0]) + int(np.sum(keep[1:] & ~keep[:-1]))
+    keep = ~np.isin(np.arange(len(df)), sorted(bad))
+    idx = np.flatnonzero(keep)
+    assume(idx.size >= 25 and not np.any(np.diff(idx) == 4))  # a step of exactly 4 sample steps is the edge
+    cuts = int(np.sum(np.diff(idx) > 4))
     with tempfile.TemporaryDirectory() as folder:
         drive = load_drive(write(Path(folder), df), drop_invalid=True, min_samples=1)
+    assert drive.frame["segment"].nunique() == cuts + 1
     segment = drive.frame["segment"].to_numpy()
-    assert drive.n == keep.sum()
-    assert len(np.unique(segment)) == blocks
     assert np.all(np.diff(segment) >= 0) and np.all(np.diff(segment) <= 1)
 
 
@@ -502,13 +532,12 @@ def test_resample_bridges_gap(tmp_path: Path) -> None:
     assert any("interpolated" in note and "bridged 1 short gap(s) up to 0.15 s" in note for note in drive.notes)
 
 
-def test_resample_does_not_bridge_dropped_rows(tmp_path: Path) -> None:
+def test_resample_bridges_a_dropped_row(tmp_path: Path) -> None:
     df = generic()
     df["time"] = np.arange(len(df)) * 0.1
     df.loc[100, "acc"] = np.nan
     drive = load_drive(write(tmp_path, df), drop_invalid=True, resample=True)
-    counts = drive.frame["segment"].value_counts().sort_index().tolist()
-    assert counts == [2 * 100 - 1, 2 * 99 - 1]
+    assert drive.frame["segment"].nunique() == 1 and drive.n == 2 * len(df) - 1
 
 
 def test_reversing_rows_are_dropped_with_a_new_segment(tmp_path: Path) -> None:

@@ -64,9 +64,12 @@ class Rows:
 def handle_invalid(
     values: dict[str, np.ndarray], rows: Rows, drop_invalid: bool, notes: list[str]
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Reject NaN/inf, or drop those rows and start a new segment after each dropped block.
+    """Reject NaN/inf, or drop those rows (docs/data.md rule 4).
 
-    Dropping updates `rows.kept`, so that later messages still name the original CSV lines.
+    With a time column a dropped block is a time gap like a missing row: up to 3 missing samples are
+    bridged by the resampler, a longer block starts a new segment (`clock.check_time`). Without one, the
+    rows' spacing is all that dates them, so every dropped block starts a new segment. Dropping updates
+    `rows.kept`, so that later messages still name the original CSV lines.
     """
     invalid = {k: ~np.isfinite(v) for k, v in values.items()}
     bad = np.logical_or.reduce(list(invalid.values()))
@@ -82,12 +85,18 @@ def handle_invalid(
             f"fix the file or pass --drop-invalid (drop_invalid=True) to drop these rows"
         )
     kept = np.flatnonzero(~bad)
+    timed = "time" in values
+    after = ("a dropped block is a time gap (up to 3 missing samples bridged, a longer one starts a new segment)"
+             if timed else "each dropped block starts a new segment")
     notes.append(
         f"{rows.source}: dropped {int(bad.sum())} rows with NaN/inf ({rows.lines(bad)}; "
-        f"columns {', '.join(columns)}); each dropped block starts a new segment"
+        f"columns {', '.join(columns)}); {after}"
     )
     rows.kept = kept
-    segment = np.concatenate([[0], np.cumsum(np.diff(kept) > 1)]).astype(np.int64) if kept.size else kept
+    if timed:
+        segment = np.zeros(kept.size, dtype=np.int64)
+    else:
+        segment = np.concatenate([[0], np.cumsum(np.diff(kept) > 1)]).astype(np.int64) if kept.size else kept
     return {k: v[kept] for k, v in values.items()}, segment
 
 

@@ -18,7 +18,7 @@ from .resample import resample_segment
 from .schema import DT, MAX_RATE_HZ, MIN_RATE_HZ, RATE_TOLERANCE, SAMPLE_RATE_HZ, DataError, first_rows
 
 GAP_FACTOR = 1.5  # a time step longer than GAP_FACTOR x the median step misses samples (bridged by interpolation)
-SEGMENT_GAP_FACTOR = 4.0  # a step longer than this x the median step (3 or more missing samples) starts a segment
+SEGMENT_GAP_FACTOR = 4.0  # a step longer than this x the median step (more than 3 missing samples) starts a segment
 JITTER_TOLERANCE = 0.1  # a 20 Hz log whose steps all lie within dt (1 +- this) is used as is
 EPOCH_S = 1e8  # a time column starting beyond this many seconds (about 3 years) is absolute epoch time
 DAY_S = 86400.0

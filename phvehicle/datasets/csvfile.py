@@ -23,7 +23,9 @@ from .columns import label
 from .schema import DataError, first_rows
 
 _DELIMITERS = (",", ";", "\t")
-NAN_TOKENS = frozenset({"", "nan", "+nan", "-nan", "na", "n/a", "#n/a", "null", "none", "nat"})
+# a lone dash is a logger app's "no reading" in a data row (Torque Pro writes "-"), and "no unit" in a units row
+DASHES = frozenset({"-", "--"})
+NAN_TOKENS = frozenset({"", "nan", "+nan", "-nan", "na", "n/a", "#n/a", "null", "none", "nat"}) | DASHES
 ENCODINGS = ("utf-8-sig", "latin-1")  # latin-1 decodes any byte string: the last resort
 HEAD_LINES = 2000  # a preamble and header are looked for in this many first lines
 BLOCK = 3  # the data starts at a data line followed by this many more (blank lines between them allowed)
@@ -209,7 +211,7 @@ def _kind(fields: list[str], sep: str) -> str:
     num = text = missing = 0
     codes = True
     for f in fields:
-        if not f:
+        if not f or f in DASHES:  # a dash marks a data row's missing value and a units row's "no unit"
             continue
         if f.casefold() in NAN_TOKENS:
             missing += 1

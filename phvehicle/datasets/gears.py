@@ -35,8 +35,9 @@ def gear_ratios(ratio: np.ndarray) -> np.ndarray:
     from scipy.signal import find_peaks
 
     x = np.log(ratio)
-    lo, hi = float(np.min(x)), float(np.max(x))
-    nbins = max(int(np.ceil((hi - lo) / BIN_LOG)) + 1, 3)
+    pad = int(np.ceil(4 * SMOOTH_BINS)) + 1  # empty bins on both sides: a peak in an edge bin is still a peak
+    lo, hi = float(np.min(x)) - pad * BIN_LOG, float(np.max(x)) + pad * BIN_LOG
+    nbins = int(np.ceil((hi - lo) / BIN_LOG)) + 1
     counts = np.bincount(((x - lo) / BIN_LOG).astype(np.int64), minlength=nbins).astype(np.float64)
     dens = gaussian_filter1d(counts, SMOOTH_BINS, mode="constant")
     window = int(round(MATCH_TOLERANCE / BIN_LOG))

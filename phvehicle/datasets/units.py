@@ -16,6 +16,7 @@ from .schema import DataError
 
 G0 = 9.80665  # standard gravity [m/s^2] (the g of an accelerometer calibrated in g)
 KMH = 1.0 / 3.6
+KNOT = 1852.0 / 3600.0  # exact, 1 international nautical mile = 1852 m (NMEA GNSS speed)
 MPH = 0.44704  # exact, 1 mile = 1609.344 m
 FOOT = 0.3048  # exact
 
@@ -31,12 +32,16 @@ class Unit:
 
 
 UNITS: tuple[Unit, ...] = (
-    Unit("m/s", "speed", 1.0, ("m/s", "mps", "ms-1", "m s-1", "m*s^-1", "m/sec")),
-    Unit("km/h", "speed", KMH, ("km/h", "kmh", "kph", "kmph", "km/hr", "kmh-1", "km h-1")),
-    Unit("mph", "speed", MPH, ("mph", "mi/h", "miles/h")),
+    Unit("m/s", "speed", 1.0, ("m/s", "mps", "ms-1", "m s-1", "m*s^-1", "m/sec", "meters/second", "metres/second",
+                                "meter/second", "metre/second")),
+    Unit("km/h", "speed", KMH, ("km/h", "kmh", "kph", "kmph", "km/hr", "kmh-1", "km h-1", "km/hour",
+                                 "kilometers/hour", "kilometres/hour")),
+    Unit("mph", "speed", MPH, ("mph", "mi/h", "mi/hr", "miles/h", "miles/hour")),
     Unit("ft/s", "speed", FOOT, ("ft/s", "fps")),
+    Unit("kn", "speed", KNOT, ("kn", "kt", "kts", "knot", "knots")),
     Unit("m/s^2", "acceleration", 1.0, ("m/s^2", "m/s2", "m/s/s", "m/s²", "ms-2", "m s-2", "mps2", "m/sec^2")),
     Unit("g", "acceleration", G0, ("g", "gs", "g's")),
+    Unit("mg", "acceleration", 1e-3 * G0, ("mg", "milli-g")),  # MEMS accelerometers report milli-g
     Unit("ft/s^2", "acceleration", FOOT, ("ft/s^2", "ft/s2", "ft/s²")),
     Unit("s", "time", 1.0, ("s", "sec", "secs", "second", "seconds", "epoch", "epoch s", "unix s")),
     Unit("ms", "time", 1e-3, ("ms", "msec", "millisecond", "milliseconds", "epoch ms")),
