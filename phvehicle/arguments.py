@@ -61,6 +61,10 @@ def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
                    help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
                         "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
                         f"nnodely projected gradient (default {TrainConfig.stage1})")
+    p.add_argument("--brake-mask", choices=["auto", "on", "off"], default=TrainConfig.brake_mask,
+                   help="without a brake channel, the robust stage 1 leaves out the windows whose drive command is at "
+                        "its floor (accelerator released: where an unlogged friction brake can act): auto (default) "
+                        "when the data show braking there, on always, off never")
     p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
     p.add_argument("--bootstrap", type=replicates, default=200, metavar="N",
                    help="stage-1 block-bootstrap replicates for the intervals (default 200; 0 = off)")
@@ -87,6 +91,7 @@ def train_config(args: argparse.Namespace) -> Any:
     from phvehicle.training.config import TrainConfig
 
     return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
+                       brake_mask=getattr(args, "brake_mask", "auto"),
                        bootstrap_block_m=1000.0 * args.block_km, acc_lag=args.acc_lag, split=getattr(args, "split", "auto"),
                        acc_frame=getattr(args, "acc_frame", "auto"))
 

@@ -201,3 +201,120 @@ def test_upper_scale_without_a_brake_channel_keeps_the_noise_scale_and_the_road_
     assert plain.values["c0"][0] - c0 > 0.05  # least squares books the braking as road load
     assert abs(fits["upper"].robust["scale_mps2"] / 0.05 - 1) < 0.1 < fits["mad"].robust["scale_mps2"] / 0.05 - 1
     assert abs(fits["upper"].values["c0"][0] - c0) < 0.01 and fits["upper"].robust["scale_estimator"] == "upper"
+
+
+def test_released_command_mask_removes_shallow_unlogged_braking():
+    """Shallow unlogged braking (0.15 m/s^2, 3 sigma: inside the bisquare's 4.685 sigma) with the accelerator
+    released biases the Tukey road load; leaving out the windows at the command's floor removes the bias."""
+    from phvehicle.training.unlogged import released_mask
+
+    spec = spec_from_dict({"residual": {"enabled": False}, "drive": {"gears": [1, 2, 3, 4, 5, 6]}})
+    vm = build_vehicle(spec, SCALES)
+    truth = random_params(vm, 5)
+    truth["c0"] = np.array([0.15])
+    vm = build_vehicle(spec, SCALES, truth)
+    n, seed = 6000, 5
+    series = random_series(n, seed)
+    ends = np.arange(30, n)
+    rng = np.random.default_rng(seed)
+    hit = np.zeros(ends.size, dtype=bool)
+    for start in rng.choice(ends.size - 40, size=int(0.2 * ends.size / 40), replace=False):
+        hit[start:start + 40] = True
+    series["trq"][ends[hit]] = -150.0  # the accelerator released: the command at its floor
+    a = run_graph(vm, graph_windows(vm, series, ends), float64=True)["a_fir"]
+    target = a + rng.normal(0, 0.05, a.size) - 0.15 * hit
+    regs = lambda e: backbone_regressors(spec, SCALES, series, e)  # noqa: E731
+    prior, info = released_mask(series["trq"][ends])
+    assert info["applied"] and info["floor"] == -150.0 and prior[hit].max() == 0.0
+    assert 0 < np.sum(prior[~hit] == 0) < 0.02 * ends.size  # windows under drive near the floor: about 1 %
+    plain = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10,
+                                     scale="upper")
+    masked = robust.solve_irls_blocks(regs, ends, target, vm.params, 3e-5, "tukey", block=1000, margin=10,
+                                      scale="upper", prior=prior)
+    c0 = truth["c0"][0]
+    assert abs(plain.values["c0"][0] - c0) > 0.01  # shallow braking leaks into the road load
+    assert abs(masked.values["c0"][0] - c0) < 0.005, masked.values["c0"]
+    rob = masked.robust
+    assert rob["left_out"] == int(np.sum(prior == 0)) and masked.left_out.sum() == rob["left_out"]
+    assert np.all(masked.weights[prior == 0] == 0.0)
+    assert rob["downweighted"] == int(np.sum((masked.weights < 0.5) & (prior > 0)))
+
+
+def test_released_mask_is_refused_when_the_command_rests_at_its_floor():
+    from phvehicle.training.unlogged import MIN_KEPT_SHARE, released_mask
+
+    command = np.concatenate([np.zeros(800), np.linspace(1, 100, 200)])  # 80 % at 0 %, 1 % more within the band
+    prior, info = released_mask(command)
+    assert prior is None and not info["applied"] and "81%" in info["reason"] and 0.19 < MIN_KEPT_SHARE
+    prior, info = released_mask(np.linspace(0, 100, 1001))
+    assert info["applied"] and info["threshold"] == 1.0 + 0.05 * 98.0 and int(np.sum(prior == 0)) == 60
+
+
+def test_robust_warnings_name_the_mask_and_count_only_the_solved_windows():
+    from types import SimpleNamespace
+
+    from phvehicle.training.checks import robust_warnings
+
+    rob = {"windows": 1000, "left_out": 400, "downweighted": 100, "mean_residual_downweighted_mps2": -0.4,
+           "released_mask": {"applied": True, "masked": 400, "windows": 1000, "threshold": -11.75}}
+    lines = robust_warnings(SimpleNamespace(robust=rob))
+    assert len(lines) == 1 and "left out 400 of 1000 training windows" in lines[0] and "<= -11.75" in lines[0]
+    rob["downweighted"] = 150  # 25 % of the 600 solved windows
+    assert "downweighted 25% of the training windows (150 of 600" in robust_warnings(SimpleNamespace(robust=rob))[1]
+
+
+def test_fit_without_brake_channel_leaves_out_the_released_windows(tmp_path):
+    """`phvehicle fit --columns brk=none` on a drive with braking: metrics.json carries the mask and its
+    evidence, per file, and the run warns; the other stage-1 counts cover the remaining windows."""
+    import json
+
+    import pytest
+
+    from clitools import CONTRACT, MINUTES, SEED
+    from phvehicle.cli import main
+    from phvehicle.datasets.simulator import simulate
+    from phvehicle.training.config import TrainConfig
+
+    sim = simulate(SEED, MINUTES)
+    sim.frame[CONTRACT].to_csv(tmp_path / "drive.csv", index=False)
+    out = tmp_path / "run"
+    assert main(["fit", str(tmp_path / "drive.csv"), "--columns", "brk=none", "--out", str(out), "--quiet",
+                 "--no-blackbox", "--bootstrap", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    rob = m["stage1"]["robust"]
+    mask = rob["released_mask"]
+    assert mask["applied"] and mask["band"] == 0.05 and rob["left_out"] == mask["masked"]
+    trq = sim.frame["trq"].to_numpy()
+    assert np.percentile(trq, 0.5) <= mask["floor"] < 0 and mask["threshold"] < 0.5 * np.percentile(trq, 99)
+    assert 0 < rob["left_out"] <= int(np.sum(trq <= mask["threshold"]))  # training windows are a subset of the rows
+    per_file = rob["downweighted_per_segment"]
+    assert sum(p["left_out"] for p in per_file.values()) == rob["left_out"]
+    assert sum(p["downweighted"] for p in per_file.values()) == rob["downweighted"]
+    assert any(w.startswith("no brake channel: stage 1 left out") for w in m["warnings"])
+    ev = mask["evidence"]  # the unmasked fit found braking at the floor: most rejected decelerations are there
+    assert ev["braking"] and ev["rate_ratio"] > ev["excess"] and ev["p_value"] < 1e-3
+    assert ev["floor_windows"] == mask["masked"] and ev["floor_windows"] + ev["drive_windows"] == rob["windows"]
+    with pytest.raises(ValueError, match="--brake-mask 'always'"):
+        TrainConfig(brake_mask="always")
+
+
+def test_braking_evidence_separates_braking_from_coasting_at_the_floor():
+    """Rejected decelerations at the floor: as frequent as under drive (noise) is coasting; 5 times as frequent
+    is braking. The decision needs the excess to be significant, so a handful of windows decides nothing."""
+    from phvehicle.training.unlogged import braking_evidence
+
+    rng = np.random.default_rng(0)
+    n = 20000
+    floor = rng.random(n) < 0.25
+    residuals = rng.normal(0, 1, n)
+    weights = np.where(np.abs(residuals) > 2.53, 0.2, 1.0)  # Tukey's w < 0.5 beyond 0.541 c sigma
+    coasting = braking_evidence(weights, residuals, floor)
+    assert not coasting["braking"] and 0.7 < coasting["rate_ratio"] < 1.4
+    braking = weights.copy()
+    braking[floor & (rng.random(n) < 0.025)] = 0.0  # 2.5 % of the floor windows: an unlogged brake
+    residuals_b = np.where(braking == 0.0, -np.abs(residuals) - 3.0, residuals)
+    found = braking_evidence(braking, residuals_b, floor)
+    assert found["braking"] and found["rate_ratio"] > 4 and found["p_value"] < 1e-6
+    few = np.zeros(n, dtype=bool)
+    few[:20] = True
+    assert not braking_evidence(braking, residuals_b, few)["braking"]  # 20 windows: no evidence either way

@@ -176,16 +176,21 @@ def part_labels(prep: Prepared) -> np.ndarray:
 
 
 def downweighted_per_segment(prep: Prepared, ends: np.ndarray, weights: np.ndarray | None,
+                             left_out: np.ndarray | None = None,
                              threshold: float = 0.5) -> dict[str, dict[str, int]] | None:
-    """Robust stage 1: windows and downweighted windows (w < threshold) per file or segment."""
+    """Robust stage 1 per file or segment: windows, windows left out by the released-command mask, and
+    of the others those downweighted (w < threshold) and rejected (w = 0)."""
     if weights is None:
         return None
     labels = part_labels(prep)[ends]
+    out_mask = np.zeros(weights.size, dtype=bool) if left_out is None else left_out
     out: dict[str, dict[str, int]] = {}
     for lab in dict.fromkeys(labels):
         sel = labels == lab
-        out[str(lab)] = {"windows": int(sel.sum()), "downweighted": int(np.sum(weights[sel] < threshold)),
-                         "rejected": int(np.sum(weights[sel] == 0.0))}
+        inside = sel & ~out_mask
+        out[str(lab)] = {"windows": int(sel.sum()), "left_out": int(np.sum(sel & out_mask)),
+                         "downweighted": int(np.sum(weights[inside] < threshold)),
+                         "rejected": int(np.sum(weights[inside] == 0.0))}
     return out
 
 

@@ -82,7 +82,8 @@ def stage1_block(result: FitResult) -> dict[str, Any] | None:
             "unidentified_gears": s.unidentified_gears, "status": s.solver}
     if s.robust is not None:
         out["robust"] = dict(s.robust)
-        out["robust"]["downweighted_per_segment"] = ev.downweighted_per_segment(result.prep, result.ends.train, s.weights)
+        out["robust"]["downweighted_per_segment"] = ev.downweighted_per_segment(result.prep, result.ends.train, s.weights,
+                                                                               s.left_out)
     return out
 
 

@@ -87,11 +87,25 @@ ROBUST_MANY = 0.2
 
 
 def robust_warnings(s1: Any) -> list[str]:
-    """The robust stage 1 rejected a large share of the windows: which way their residuals point says why."""
+    """The released-command mask, when applied or refused; and when the robust stage 1 rejected a large share
+    of the windows, which way their residuals point says why."""
     rob = getattr(s1, "robust", None) if s1 is not None else None
-    if not rob or not rob["windows"] or rob["downweighted"] < ROBUST_MANY * rob["windows"]:
+    if not rob or not rob["windows"]:
         return []
-    share, mean = rob["downweighted"] / rob["windows"], rob["mean_residual_downweighted_mps2"]
+    out = []
+    mask = rob.get("released_mask") or {}
+    if mask.get("applied"):
+        out.append(f"no brake channel: stage 1 left out {mask['masked']} of {mask['windows']} training windows whose "
+                   f"drive command is at its floor (<= {mask['threshold']:.4g}; accelerator released, where an "
+                   "unlogged friction brake can act"
+                   + (f", {mask['evidence']['rate_ratio']:.1f} times as many rejected decelerations there as under "
+                      "drive" if "evidence" in mask else "") + "); --brake-mask off keeps them")
+    elif mask.get("reason", "").startswith(("the command is at its floor", "no braking")):
+        out.append(f"no brake channel: the released-command mask is not applied: {mask['reason']}")
+    solved = rob["windows"] - rob.get("left_out", 0)  # the windows the robust weights apply to
+    if not solved or rob["downweighted"] < ROBUST_MANY * solved:
+        return out
+    share, mean = rob["downweighted"] / solved, rob["mean_residual_downweighted_mps2"]
     if mean is not None and mean > 0:
         why = ("their measured acceleration lies above the model on average: the channels miss a driving force or "
                "a nonlinearity of the command (a throttle map, gears), which a robust fit cannot fix; compare "
@@ -99,5 +113,5 @@ def robust_warnings(s1: Any) -> list[str]:
     else:
         why = ("their measured acceleration lies below the model on average: braking or drag that no channel "
                "carries (an unlogged brake, cornering), kept out of the road load")
-    return [f"robust stage 1 downweighted {share:.0%} of the training windows ({rob['downweighted']} of "
-            f"{rob['windows']}, mean residual {mean:+.3f} m/s^2): {why}"]
+    return out + [f"robust stage 1 downweighted {share:.0%} of the training windows ({rob['downweighted']} of "
+                  f"{solved}, mean residual {mean:+.3f} m/s^2): {why}"]

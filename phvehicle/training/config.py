@@ -17,6 +17,10 @@ class TrainConfig:
     # default "tukey": on the simulated benchmark it costs nothing with a logged brake (A -0.4 % against
     # -1.8 % for lsq) and keeps A within 8 % of truth with the brake unlogged (lsq: +387 %), docs/equations.md
     stage1: str = "tukey"
+    # without a brake channel the robust stage 1 leaves out the windows whose drive command is at its floor
+    # (where an unlogged friction brake can act, training/unlogged.py): "auto" (on the evidence of braking
+    # there) | "on" | "off"
+    brake_mask: str = "auto"
     acc_lag: str = "auto"  # delay of acc behind dv/dt: "auto" (estimated, removed when >= 2 samples), "off", or seconds
     lambda_fir: float = 3e-5  # ridge weight of eq. (41)
     min_speed_mps: float = 1.0  # samples slower than this are left out of every fit
@@ -49,6 +53,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.stage1 not in STAGE1_SOLVERS:
             raise ValueError(f"stage1 must be one of {', '.join(STAGE1_SOLVERS)}, got {self.stage1!r}")
+        from phvehicle.training.unlogged import MODES
+
+        if self.brake_mask not in MODES:
+            raise ValueError(f"--brake-mask {self.brake_mask!r}: expected one of {', '.join(MODES)}")
         from phvehicle.datasets.accframe import FRAMES
         from phvehicle.datasets.splits import parse_split
 

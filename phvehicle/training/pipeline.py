@@ -27,7 +27,7 @@ from phvehicle.models.resolve import (bound_candidates, bound_spec, complete_dri
                                       resolve_spec)
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
-from phvehicle.training import checks, identifiability, robust, stage1, stage2
+from phvehicle.training import checks, identifiability, robust, stage1, stage2, unlogged
 from phvehicle.training.baselines import BlackboxResult, blackbox_job, run_blackbox
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_runs
@@ -101,15 +101,40 @@ def _stage1(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainConfig,
         res = stage1.solve_lsq_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, gear, spec.drive.gears)
         return res.values, res
     if cfg.stage1 in robust.WEIGHTS:
-        res = robust.solve_irls_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, cfg.stage1,
-                                       gear, spec.drive.gears, margin=int(round(robust.EVENT_MARGIN_S / prep.drive.dt)),
-                                       scale=robust_scale_side(spec))
+        def solve(prior: np.ndarray | None) -> stage1.Stage1Result:
+            return robust.solve_irls_blocks(regressors, ends, prep.acc_bar[ends], infos, cfg.lambda_fir, cfg.stage1,
+                                            gear, spec.drive.gears, scale=robust_scale_side(spec), prior=prior,
+                                            margin=int(round(robust.EVENT_MARGIN_S / prep.drive.dt)))
+
+        prior, released = released_windows(spec, prep, ends, cfg)
+        if prior is not None and cfg.brake_mask == "auto":  # the unmasked fit says whether the floor brakes
+            res = solve(None)
+            released["evidence"] = unlogged.braking_evidence(res.weights, res.residuals, prior == 0)
+            if released["evidence"]["braking"]:
+                res = solve(prior)
+            else:
+                released.update(applied=False, masked=0, reason=unlogged.NO_EVIDENCE)
+        else:
+            res = solve(prior)
+        res.robust["released_mask"] = released
         return res.values, res
     vm = build_vehicle(spec, prep.scales, seed=cfg.seed)
     names = load_runs(vm.modely, series, ends, max(vm.windows.values()), "s1_")
     stage1.solve_gradient(vm, names, cfg, progress)
     values = {n: v for n, v in vm.parameter_values().items() if n in infos}
     return values, None
+
+
+def released_windows(spec: ModelSpec, prep: Prepared, ends: np.ndarray,
+                     cfg: TrainConfig) -> tuple[np.ndarray | None, dict]:
+    """The robust stage 1's released-command mask candidate (`training/unlogged.py`): without a brake channel
+    the windows whose drive command is at its floor, where an unlogged friction brake can act; with
+    `brake_mask` auto `_stage1` applies it on the evidence of braking there."""
+    if cfg.brake_mask == "off":
+        return None, {"applied": False, "reason": "--brake-mask off"}
+    if spec.brake.enabled:
+        return None, {"applied": False, "reason": "the brake channel carries the braking"}
+    return unlogged.released_mask(prep.drive.column("trq")[ends])
 
 
 def robust_scale_side(spec: ModelSpec) -> str:

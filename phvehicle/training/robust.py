@@ -137,12 +137,14 @@ def _gram_solve(gram: np.ndarray, rhs: np.ndarray, bounds: tuple[np.ndarray, np.
 def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
                       infos: dict[str, ParamInfo], lam: float, kind: str, gear_at_ends: np.ndarray | None = None,
                       gears: tuple[int, ...] = (), block: int = BLOCK, margin: int = 0, acc: float = ACC,
-                      gram: bool = True, scale: str = "mad") -> Stage1Result:
+                      gram: bool = True, scale: str = "mad", prior: np.ndarray | None = None) -> Stage1Result:
     """Eq. (41)-(42) with robust weights (`kind` in WEIGHTS); `Stage1Result.weights` holds the final w_k
     per window (in `ends` order), `robust` the scale, the iterations and how many windows were downweighted.
     With Tukey weights and `margin` > 0 (window ends; the pipeline passes EVENT_MARGIN_S), the windows within
     `margin` of a downweighted run get weight 0 too, and the solve is repeated once. `scale` is the
-    noise scale's estimator (`robust_scale`): "upper" for a drive whose braking is not logged.
+    noise scale's estimator (`robust_scale`): "upper" for a drive whose braking is not logged. `prior` (1 or 0
+    per window, `unlogged.released_mask`) leaves windows out of every solve and of the scale; the margin
+    also widens its runs of 0 (a brake's release ramp).
 
     Each weight function iterates until the residuals' relative change ||r_i - r_(i-1)|| / ||r_(i-1)|| is
     at most `acc` (MASS::rlm's rule, default ACC) or MAX_ITER times. With `gram` the iterations solve the
@@ -216,7 +218,9 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
         return solve_qr(w) if theta is None else (None, theta)
 
     step = solve_fast if gram else solve_qr
-    w = np.ones(n)
+    base = np.ones(n) if prior is None else np.asarray(prior, dtype=np.float64)
+    kept = base > 0
+    w = base.copy()
     res, theta = solve_qr(w)  # the plain LSQ start, as reported by `stage1`
     p, bounds = theta.size, (_bounds(probe, infos) if n else None)
     solved = True  # `res` is the QR solve at the current weights
@@ -227,8 +231,8 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
     for stage in (["huber"] if kind == "huber" else ["huber", "tukey"]):
         per_stage[stage], done = 0, False
         for _ in range(MAX_ITER):
-            sigma = robust_scale(r, scale)
-            w_new = weight(stage, r / sigma)
+            sigma = robust_scale(r[kept], scale)
+            w_new = weight(stage, r / sigma) * base
             if not w_new.sum() > 0:
                 break
             change = float(np.max(np.abs(w_new - w))) if n else 0.0
@@ -244,27 +248,31 @@ def solve_irls_blocks(regressors: Callable[[np.ndarray], Regression], ends: np.n
                 break
         converged = converged and done
     widened = 0
-    if kind == "tukey" and margin > 0:
+    if kind == "tukey" and margin > 0:  # a run of left-out windows (prior 0) is widened too
         low = w < DOWNWEIGHTED
         events = event_mask(ends, low, margin, max(1, margin * EVENT_MIN_S / EVENT_MARGIN_S))
-        widened = int(np.sum(events & ~low))
+        widened = int(np.sum(events & ~low))  # windows of weight >= 0.5 the margin set to 0
         w = np.where(events, 0.0, w)
         solved = False
     if not solved:
         res, theta = solve_qr(w)  # the reported solve: the blocked QR at the final weights
         r = residuals(theta)
     res.weights = w
+    res.left_out = ~kept if prior is not None else None
+    res.residuals = r
     res.rmse_fit = float(np.sqrt(np.mean(r ** 2))) if n else 0.0
     res.robust = {
         "weight": kind, "tuning_constant": TUNING[kind], "scale_estimator": scale,
-        "scale_mps2": robust_scale(r, scale),
+        "scale_mps2": robust_scale(r[kept], scale),
         "iterations": len(history), "iterations_per_stage": per_stage, "converged": converged,
         "stop_rule": f"relative residual change <= {acc:g} (MASS::rlm), at most {MAX_ITER} per weight function",
         "last_residual_change": history[-1]["residual_change"] if history else 0.0,
         "windows": n, "event_margin_windows": margin if kind == "tukey" else 0,
         "widened": widened,
-        "downweighted": int(np.sum(w < DOWNWEIGHTED)), "rejected": int(np.sum(w == 0.0)),
+        "left_out": int(np.sum(~kept)),
+        "downweighted": int(np.sum((w < DOWNWEIGHTED) & kept)), "rejected": int(np.sum((w == 0.0) & kept)),
         "effective_windows": float(w.sum()), "rmse_fit_weighted": float(np.sqrt(np.sum(w * r ** 2) / max(w.sum(), 1e-300))),
-        "mean_residual_downweighted_mps2": float(np.mean(r[w < DOWNWEIGHTED])) if np.any(w < DOWNWEIGHTED) else None,
+        "mean_residual_downweighted_mps2": (float(np.mean(r[(w < DOWNWEIGHTED) & kept]))
+                                            if np.any((w < DOWNWEIGHTED) & kept) else None),
     }
     return res

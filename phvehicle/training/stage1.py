@@ -36,6 +36,8 @@ class Stage1Result:
     solver: dict[str, Any] = field(default_factory=dict)
     weights: np.ndarray | None = None  # robust stage 1: the final IRLS weight of every window (None: plain LSQ)
     robust: dict[str, Any] | None = None  # robust stage 1: scale, iterations, downweighted counts
+    left_out: np.ndarray | None = None  # robust stage 1: True for a window a prior mask left out (unlogged.py)
+    residuals: np.ndarray | None = None  # robust stage 1: a_bar - a_FIR of every window at the final solve
 
 
 def gear_windows(gear: np.ndarray, gears: tuple[int, ...]) -> dict[int, int]:
