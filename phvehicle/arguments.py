@@ -61,6 +61,9 @@ def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
                    help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
                         "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
                         f"nnodely projected gradient (default {TrainConfig.stage1})")
+    p.add_argument("--residual-lr", default=TrainConfig.residual_lr, metavar="paper|auto|LR",
+                   help="stage-2 learning rate: the paper's 2e-4 (paper, default), chosen on the monitor segment "
+                        "between it and Adam's default 1e-3 (auto: one more epoch selection), or a number")
     p.add_argument("--brake-mask", choices=["auto", "on", "off"], default=TrainConfig.brake_mask,
                    help="without a brake channel, the robust stage 1 leaves out the windows whose drive command is at "
                         "its floor (accelerator released: where an unlogged friction brake can act): auto (default) "
@@ -91,7 +94,7 @@ def train_config(args: argparse.Namespace) -> Any:
     from phvehicle.training.config import TrainConfig
 
     return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
-                       brake_mask=getattr(args, "brake_mask", "auto"),
+                       brake_mask=getattr(args, "brake_mask", "auto"), residual_lr=getattr(args, "residual_lr", "paper"),
                        bootstrap_block_m=1000.0 * args.block_km, acc_lag=args.acc_lag, split=getattr(args, "split", "auto"),
                        acc_frame=getattr(args, "acc_frame", "auto"))
 

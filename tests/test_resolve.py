@@ -141,3 +141,38 @@ def test_residual_bound_option_refuses_bad_values_and_writes_nothing(tmp_path, c
     out = tmp_path / "run"
     assert main(["fit", "--residual-bound", "huge", "--out", str(out), "--quiet"]) == 2
     assert "--residual-bound" in capsys.readouterr().err and not out.exists()
+
+
+def test_residual_lr_auto_is_chosen_on_the_monitor_segment(short_drive_dir):
+    """`--residual-lr auto`: the epoch selection runs at the paper's 2e-4 and at Adam's 1e-3, and the rate with
+    the lower monitor loss at its selected epoch is kept, in the config the final residual is trained with."""
+    from phvehicle.training import pipeline
+    from phvehicle.training.config import TrainConfig
+
+    cfg = TrainConfig(max_epochs=40, patience=40, bootstrap_replicates=0, residual_lr="auto")
+    res = pipeline.fit(load_drive(short_drive_dir / "drive.csv"), load_spec(), cfg, blackbox=False, parallel=False)
+    rows = res.residual_choice
+    assert [r["lr"] for r in rows] == [2e-4, 1e-3] and all(r["bound_mps2"] == 0.45 for r in rows)
+    best = min(rows, key=lambda r: (r["monitor_loss"], r["lr"]))
+    assert res.config.lr == best["lr"] and res.selected_epoch == best["selected_epoch"]
+    assert rows[0]["monitor_loss"] != rows[1]["monitor_loss"]  # two real trainings, not one reused
+    note = next(n for n in res.notes if n.startswith("residual learning rate"))
+    assert f"lr = 0.0002: {rows[0]['monitor_loss']:.5f}" in note and f"lr = 0.001: {rows[1]['monitor_loss']:.5f}" in note
+    paper = TrainConfig(max_epochs=40, patience=40, bootstrap_replicates=0)
+    assert paper.lr_candidates() == (2e-4,) and pipeline.fit(
+        load_drive(short_drive_dir / "drive.csv"), load_spec(), paper, blackbox=False, parallel=False).residual_choice is None
+
+
+def test_residual_lr_values(tmp_path, capsys):
+    from phvehicle.training.config import TrainConfig
+
+    assert TrainConfig(residual_lr="auto").lr_candidates() == (2e-4, 1e-3)
+    fixed = TrainConfig(residual_lr="5e-4")
+    assert fixed.lr == 5e-4 and fixed.lr_candidates() == (5e-4,)
+    for bad in ("fast", "0", "-1e-3", "nan", "2"):
+        with pytest.raises(ValueError, match="--residual-lr"):
+            TrainConfig(residual_lr=bad)
+    out = tmp_path / "run"
+    assert main(["fit", "--residual-lr", "fast", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--residual-lr 'fast'" in err[0] and not out.exists()

@@ -197,6 +197,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         "epochs_run_selection": result.history_select.epochs_run,
         "monitor_loss_epoch0": result.monitor_loss_epoch0,
         "residual_rejected": result.residual_rejected,
+        "residual_choice": result.residual_choice,
         "rmse_val": rmse_val,
         "rmse_train": rmse_tr,
         "parameters": params,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 STAGE1_SOLVERS = ("lsq", "huber", "tukey", "gradient")
+ADAM_DEFAULT_LR = 1e-3  # Kingma & Ba (2015), Adam's suggested default; also the black box's rate here
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,9 @@ class TrainConfig:
     acc_frame: str = "auto"  # auto | kinematic | specific (eq. 34a)
     # stage 2, eq. (46)
     lr: float = 2e-4
+    # "paper": lr as above; "auto": the epoch selection also runs at Adam's default 1e-3 and the monitor
+    # segment keeps the learning rate with the lower selected loss (docs/equations.md); or a number
+    residual_lr: str = "paper"
     weight_decay: float = 1e-5  # lambda_res, Adam's coupled L2
     batch: int = 4096
     # short drives: the batch shrinks so that an epoch keeps the paper's 7 optimizer steps
@@ -68,6 +72,14 @@ class TrainConfig:
                 float(self.acc_lag)
             except ValueError:
                 raise ValueError(f"acc_lag must be 'auto', 'off' or seconds, got {self.acc_lag!r}") from None
+        if self.residual_lr not in ("paper", "auto"):
+            try:
+                lr = float(self.residual_lr)
+            except ValueError:
+                lr = float("nan")
+            if not (0 < lr <= 1.0):
+                raise ValueError(f"--residual-lr {self.residual_lr!r}: expected paper, auto or a learning rate in (0, 1]")
+            object.__setattr__(self, "lr", lr)
         for name in ("max_epochs", "batch", "gradient_epochs", "blackbox_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -75,6 +87,12 @@ class TrainConfig:
             raise ValueError(f"bootstrap_replicates must be 0 (off) or >= 20, got {self.bootstrap_replicates}")
         if not self.bootstrap_block_m > 0:
             raise ValueError(f"bootstrap_block_m must be > 0, got {self.bootstrap_block_m}")
+
+    def lr_candidates(self) -> tuple[float, ...]:
+        """The stage-2 learning rates the epoch selection compares on the monitor segment (one: no choice)."""
+        if self.residual_lr == "auto" and self.lr != ADAM_DEFAULT_LR:
+            return (self.lr, ADAM_DEFAULT_LR)
+        return (self.lr,)
 
     def for_windows(self, n_fit: int) -> "TrainConfig":
         """This config with the stage-2 and black-box batch scaled to `n_fit` fit windows: at least

@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -78,6 +78,8 @@ class FitResult:
     residual_rejected: bool = False  # epoch 0 won the selection: proposed = structured FIR
     uncertainty: Stage1Uncertainty | None = None  # block-bootstrap intervals of the final stage 1
     acc_lag: AccLag | None = None  # the delay of acc behind dv/dt, and whether it was removed
+    # the residual's bound / learning-rate choice on the monitor: one row per candidate (None: no choice ran)
+    residual_choice: list[dict] | None = None
 
 
 def protocol_ends(prep: Prepared, history: int, min_speed: float) -> Ends:
@@ -285,22 +287,32 @@ def _select(spec: ModelSpec, prep: Prepared, ends: Ends, series: dict[str, np.nd
     return h_select, stage2.select_epoch(h_select, epoch0), epoch0
 
 
-def _choose_bound(spec: ModelSpec, candidates: tuple[float, ...], prep: Prepared, ends: Ends,
-                  series: dict[str, np.ndarray], values_fit: dict[str, np.ndarray], z: FeatureMap, cfg: TrainConfig,
-                  progress: Progress | None) -> tuple[ModelSpec, tuple[History, int, float], str]:
-    """`[residual] bound_mps2 = "auto"`: the epoch selection run once per candidate B, and the B whose selected
-    epoch has the lowest monitor loss kept (ties and a rejected residual: the smaller, the paper's 0.45).
-    The monitor windows decide, as they decide the epoch; validation is never read."""
+def _choose_residual(spec: ModelSpec, bounds: tuple[float, ...], cfg: TrainConfig, prep: Prepared, ends: Ends,
+                     series: dict[str, np.ndarray], values_fit: dict[str, np.ndarray], z: FeatureMap,
+                     progress: Progress | None) -> tuple[ModelSpec, TrainConfig, tuple[History, int, float], list[str], list[dict]]:
+    """`[residual] bound_mps2 = "auto"` and `--residual-lr auto`: the epoch selection run once per candidate
+    bound B and learning rate, and the pair whose selected epoch has the lowest monitor loss kept (ties and a
+    rejected residual: the smaller, the paper's 0.45 and 2e-4). The monitor windows decide, as they decide
+    the epoch; validation is never read."""
     runs = []
-    for b in candidates:
+    for b in bounds:
         trial = bound_spec(spec, b)
-        h, sel, e0 = _select(trial, prep, ends, series, values_fit, z, cfg, progress)
-        runs.append((stage2.selected_loss(h, sel, e0), b, trial, (h, sel, e0)))
-    loss, b, trial, selection = min(runs, key=lambda r: (r[0], r[1]))
-    losses = ", ".join(f"B = {r[1]:.3f}: {r[0]:.5f}" for r in runs)
-    note = (f"residual bound B = {b:.3f} m/s^2 (\"auto\": chosen on the monitor segment among the paper's 0.45 and "
-            f"0.45 x this backbone's fit RMSE / 0.1087; monitor loss at the selected epoch {losses})")
-    return trial, selection, note
+        for lr in cfg.lr_candidates():
+            trial_cfg = replace(cfg, lr=lr)
+            h, sel, e0 = _select(trial, prep, ends, series, values_fit, z, trial_cfg, progress)
+            runs.append((stage2.selected_loss(h, sel, e0), b, lr, trial, trial_cfg, (h, sel, e0)))
+    loss, b, lr, trial, chosen, selection = min(runs, key=lambda r: (r[0], r[1], r[2]))
+    table = [{"bound_mps2": r[1], "lr": r[2], "selected_epoch": r[5][1], "monitor_loss": r[0]} for r in runs]
+    notes = []
+    if len(bounds) > 1:
+        losses = ", ".join(f"B = {r[1]:.3f}: {r[0]:.5f}" for r in runs if r[2] == lr)
+        notes.append(f"residual bound B = {b:.3f} m/s^2 (\"auto\": chosen on the monitor segment among the paper's 0.45 "
+                     f"and 0.45 x this backbone's fit RMSE / 0.1087; monitor loss at the selected epoch {losses})")
+    if len(cfg.lr_candidates()) > 1:
+        losses = ", ".join(f"lr = {r[2]:g}: {r[0]:.5f} (epoch {r[5][1]})" for r in runs if r[1] == b)
+        notes.append(f"residual learning rate {lr:g} (--residual-lr auto: chosen on the monitor segment among the "
+                     f"paper's {cfg.lr:g} and Adam's default 1e-3; monitor loss at the selected epoch {losses})")
+    return trial, chosen, selection, notes, table
 
 
 def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: Progress | None,
@@ -317,13 +329,16 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     z = FeatureMap(spec, prep.scales) if spec.residual.enabled else None
     selection = None  # (History, selected epoch, monitor loss at epoch 0) when the bound choice already ran it
     candidates = bound_candidates(spec, rmse_fit)
-    if z is not None and len(candidates) > 1:
+    choice: list[dict] | None = None
+    if z is not None and (len(candidates) > 1 or len(cfg.lr_candidates()) > 1):
         t0 = time.perf_counter()
-        spec, selection, note = _choose_bound(spec, candidates, prep, ends, series, values_fit, z, cfg, progress)
-        t["bound_choice"] = time.perf_counter() - t0
+        spec, cfg, selection, chosen_notes, choice = _choose_residual(spec, candidates, cfg, prep, ends, series,
+                                                                      values_fit, z, progress)
+        t["residual_choice"] = time.perf_counter() - t0
     else:
         spec, note = resolve_bound(spec, rmse_fit)
-    if note:
+        chosen_notes = [note] if note else []
+    for note in chosen_notes:
         s.notes.append(note)
         say(note)
 
@@ -393,4 +408,4 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     warnings = s.warnings + (list(unc.flags.values()) if unc is not None else [])
     return FitResult(spec, cfg, prep, ends, vm, values, selected, s1_select, s1_final, h_select, h_final,
                      max(clamp_backbone, clamp_final), None, t, warnings, s.gears, s.notes, epoch0, rejected, unc,
-                     s.acc_lag)
+                     s.acc_lag, choice)
