@@ -501,3 +501,24 @@ def test_logger_export_with_gear_letters_in_the_data_rows(tmp_path: Path) -> Non
     np.testing.assert_allclose(drive.frame["vel"], df.vel, rtol=1e-6)
     assert (drive.frame["gear"].iloc[:20] == 0).all() and (drive.frame["gear"].iloc[20:] == 3).all()
     assert any("gear letters N" in n for n in drive.notes)
+
+
+def test_a_clock_coarser_than_the_rows_is_spread_within_each_tick(tmp_path: Path) -> None:
+    """A 10 Hz logger stamping whole seconds ('10:00:00' ten times): the rows of each tick are spread evenly,
+    so the drive equals the one with exact stamps (the first tick is partial: logging began mid-second)."""
+    n = 1200
+    t = np.arange(n) * 0.1 + 0.35
+    v = 12 + 6 * np.sin(t / 30)
+    body = pd.DataFrame({"vel": v, "trq": 50 + 20 * np.sin(t / 5), "acc": np.gradient(v, t)})
+    stamps = (pd.Timestamp("2024-05-01 10:00:00") + pd.to_timedelta(np.floor(t), unit="s")).strftime("%H:%M:%S")
+    body.assign(time=stamps).to_csv(tmp_path / "coarse.csv", index=False)
+    body.assign(time=t).to_csv(tmp_path / "exact.csv", index=False)
+    coarse, exact = load_drive(tmp_path / "coarse.csv"), load_drive(tmp_path / "exact.csv")
+    pd.testing.assert_frame_equal(coarse.frame, exact.frame, rtol=1e-9)
+    note = next(x for x in coarse.notes if "clock ticks every 1 s" in x)
+    assert "median 10 rows per tick" in note and "0.1 s apart (10 Hz)" in note
+    repeated = body.assign(time=t)
+    repeated.loc[500, "time"] = repeated.loc[499, "time"]  # one repeated stamp is still an unsorted file
+    repeated.to_csv(tmp_path / "repeated.csv", index=False)
+    with pytest.raises(DataError, match="not strictly increasing"):
+        load_drive(tmp_path / "repeated.csv")

@@ -136,6 +136,40 @@ def _unwrap_midnight(seconds: np.ndarray, present: np.ndarray) -> tuple[np.ndarr
     return out, wraps
 
 
+COARSE_SHARE = 0.5  # at least this share of steps 0: the clock ticks slower than the rows are written
+
+
+def spread_coarse_stamps(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) -> dict[str, np.ndarray]:
+    """A clock coarser than the rows (a logger stamping 10 rows a second with whole seconds): when at least
+    COARSE_SHARE of the steps are 0, the time never steps back and the median rows per tick n gives a rate in
+    5-200 Hz, the rows of each tick are spread evenly over it, q / n apart (q the median tick). A partial
+    first tick ends at the next stamp; a tick with more rows than n is spread over its own count, one with
+    fewer leaves a short gap. Anything else is left to `check_time` (a repeated stamp stays an error)."""
+    t = values.get("time")
+    if t is None or t.size < 3 or not np.all(np.isfinite(t)):
+        return values
+    step = np.diff(t)
+    if np.mean(step == 0) < COARSE_SHARE or np.any(step < 0):
+        return values
+    ticks = np.flatnonzero(np.concatenate([[True], step != 0]))
+    runs = np.diff(np.append(ticks, t.size))
+    if ticks.size < 3:
+        return values
+    quantum = float(np.median(np.diff(t[ticks])))
+    n = int(np.median(runs[1:-1])) if runs.size > 2 else int(runs.max())
+    if n < 2 or not MIN_RATE_HZ <= n / quantum <= MAX_RATE_HZ:
+        return values
+    j = np.arange(t.size) - np.repeat(ticks, runs)
+    per = np.repeat(np.maximum(runs, n), runs)
+    j[: runs[0]] += max(n - int(runs[0]), 0)  # the first tick is partial: its rows are the tick's last ones
+    out = dict(values)
+    out["time"] = t + j * quantum / per
+    notes.append(f"{rows.source}: column 'time': the clock ticks every {quantum:g} s, slower than the rows "
+                 f"({np.mean(step == 0):.0%} of the steps are 0, median {n} rows per tick): each tick's rows are "
+                 f"spread evenly over it, {quantum / n:.4g} s apart ({n / quantum:.4g} Hz)")
+    return out
+
+
 def check_time(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows,
                 notes: list[str]) -> tuple[np.ndarray, bool]:
     """Check a timed file's clock (docs/data.md, "Rates"); return its segments and whether it needs `regrid`.

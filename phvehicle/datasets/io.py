@@ -17,7 +17,7 @@ import pandas as pd
 
 from . import derived_acc, units
 from .checks import Rows, check_units, check_values, drop_repeated, drop_reverse, handle_invalid
-from .clock import check_time, regrid
+from .clock import check_time, regrid, spread_coarse_stamps
 from .columns import NONE, check_column_map, parse_column_map, select_columns
 from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
 from .multirate import fill_multirate
@@ -207,6 +207,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     values = fill_multirate(values, rows, notes)
     values, segment = handle_invalid(values, rows, opts.drop_invalid, notes)
     values, segment = drop_reverse(values, segment, rows, notes)
+    values = spread_coarse_stamps(values, rows, notes)  # before drop_repeated: equal stamps are not repeats here
     values, segment = drop_repeated(values, segment, rows, notes)
     check_values(values, rows, notes)
     segment, needs_regrid = check_time(values, segment, rows, notes)
