@@ -261,6 +261,13 @@ def test_robust_warnings_name_the_mask_and_count_only_the_solved_windows():
     assert len(lines) == 1 and "left out 400 of 1000 training windows" in lines[0] and "<= -11.75" in lines[0]
     rob["downweighted"] = 150  # 25 % of the 600 solved windows
     assert "downweighted 25% of the training windows (150 of 600" in robust_warnings(SimpleNamespace(robust=rob))[1]
+    from phvehicle.training.unlogged import NO_EVIDENCE
+
+    rob.update(left_out=0, downweighted=10, released_mask={"applied": False, "candidate": True, "reason": NO_EVIDENCE})
+    assert robust_warnings(SimpleNamespace(robust=rob)) == [f"no brake channel: the released-command mask is not "
+                                                            f"applied: {NO_EVIDENCE}"]
+    rob["released_mask"] = {"applied": False, "reason": "the brake channel carries the braking"}
+    assert robust_warnings(SimpleNamespace(robust=rob)) == []
 
 
 def test_fit_without_brake_channel_leaves_out_the_released_windows(tmp_path):

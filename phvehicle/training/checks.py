@@ -100,7 +100,7 @@ def robust_warnings(s1: Any) -> list[str]:
                    "unlogged friction brake can act"
                    + (f", {mask['evidence']['rate_ratio']:.1f} times as many rejected decelerations there as under "
                       "drive" if "evidence" in mask else "") + "); --brake-mask off keeps them")
-    elif mask.get("reason", "").startswith(("the command is at its floor", "no braking")):
+    elif mask.get("candidate"):  # no brake channel, but the data refused the mask
         out.append(f"no brake channel: the released-command mask is not applied: {mask['reason']}")
     solved = rob["windows"] - rob.get("left_out", 0)  # the windows the robust weights apply to
     if not solved or rob["downweighted"] < ROBUST_MANY * solved:

@@ -29,7 +29,7 @@ from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
 from phvehicle.training import checks, identifiability, robust, stage1, stage2, unlogged
 from phvehicle.training.baselines import BlackboxResult, blackbox_job, run_blackbox
-from phvehicle.training.config import TrainConfig
+from phvehicle.training.config import ADAM_DEFAULT_LR, TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_runs
 from phvehicle.training.parallel import ChildJob
 from phvehicle.training.regressors import backbone_regressors
@@ -311,7 +311,7 @@ def _choose_residual(spec: ModelSpec, bounds: tuple[float, ...], cfg: TrainConfi
     if len(cfg.lr_candidates()) > 1:
         losses = ", ".join(f"lr = {r[2]:g}: {r[0]:.5f} (epoch {r[5][1]})" for r in runs if r[1] == b)
         notes.append(f"residual learning rate {lr:g} (--residual-lr auto: chosen on the monitor segment among the "
-                     f"paper's {cfg.lr:g} and Adam's default 1e-3; monitor loss at the selected epoch {losses})")
+                     f"paper's {cfg.lr:g} and Adam's default {ADAM_DEFAULT_LR:g}; monitor loss at the selected epoch {losses})")
     return trial, chosen, selection, notes, table
 
 

@@ -17,10 +17,12 @@ from typing import Any
 
 import numpy as np
 
+from phvehicle.training.robust import DOWNWEIGHTED
+
 MODES = ("auto", "on", "off")  # auto: on the evidence of braking at the floor; on: always; off: never
 # A released pedal, a drag torque or a saturated regeneration reads a few % of the command's range
 # above its floor (sensor offset, idle-speed control, the drag's rpm dependence). Fixed before measuring;
-# on the fair sedan 0 instead (the torque at or below 0) moves A by at most 1.1 N (docs/simulator.md).
+# on the fair sedan 0 instead (the torque at or below 0) moves A by at most 1.1 N (docs/equations.md).
 RELEASED_BAND = 0.05
 FLOOR_PERCENTILE = 1.0
 MIN_KEPT_SHARE = 0.25  # below this share of windows under drive the mask would leave too little: not applied
@@ -29,11 +31,11 @@ MIN_KEPT_SHARE = 0.25  # below this share of windows under drive the mask would 
 def released_mask(command: np.ndarray) -> tuple[np.ndarray | None, dict[str, Any]]:
     """(1 for a window under drive, 0 for one at the command's floor; None when not applied) and its summary."""
     if command.size == 0:
-        return None, {"applied": False, "reason": "no training windows"}
+        return None, {"applied": False, "candidate": True, "reason": "no training windows"}
     lo, hi = np.percentile(command, [FLOOR_PERCENTILE, 100.0 - FLOOR_PERCENTILE])
     threshold = float(lo + RELEASED_BAND * (hi - lo))
     keep = command > threshold
-    info: dict[str, Any] = {"floor": float(lo), "threshold": threshold, "band": RELEASED_BAND,
+    info: dict[str, Any] = {"candidate": True, "floor": float(lo), "threshold": threshold, "band": RELEASED_BAND,
                             "masked": int(np.sum(~keep)), "windows": int(command.size)}
     if not hi > lo or keep.mean() < MIN_KEPT_SHARE:
         info.update(applied=False, masked=0,
@@ -46,6 +48,7 @@ def released_mask(command: np.ndarray) -> tuple[np.ndarray | None, dict[str, Any
 # Evidence of braking at the floor, from the unmasked robust fit: the floor windows' rate of rejected
 # decelerations (w < 0.5, r < 0) is more than EXCESS times the rate under drive, where only noise and model
 # error produce them, i.e. most of the floor's are braking, at a one-sided binomial level of SIGNIFICANCE.
+# (Set after the ratios of docs/equations.md were seen: 1.4-1.8 without braking, 7.7-13.4 with it.)
 EXCESS = 2.0
 SIGNIFICANCE = 1e-3
 NO_EVIDENCE = ("no braking at the command's floor: its rejected decelerations are not significantly more than "
@@ -56,7 +59,7 @@ def braking_evidence(weights: np.ndarray, residuals: np.ndarray, floor: np.ndarr
     """Whether the floor windows hold decelerations no channel explains (see EXCESS), with the counts."""
     from scipy.stats import binomtest
 
-    rejected = (weights < 0.5) & (residuals < 0)
+    rejected = (weights < DOWNWEIGHTED) & (residuals < 0)
     n_floor, n_drive = int(floor.sum()), int((~floor).sum())
     k_floor, k_drive = int(rejected[floor].sum()), int(rejected[~floor].sum())
     rate_drive = k_drive / max(n_drive, 1)
