@@ -103,6 +103,14 @@ def _constant(df: pd.DataFrame) -> pd.DataFrame:
     return df.assign(vel=10.0, trq=50.0, brk=0.0, gear=3, alt=300.0, acc=0.0)
 
 
+def _held(df: pd.DataFrame, row: int, n: int) -> pd.DataFrame:
+    """Rows row+1..row+n repeat row `row` (a logger that lost its bus); the time runs on."""
+    out = df.copy()
+    cols = [c for c in df.columns if c != "time"]
+    out.loc[row + 1:row + n, cols] = df.loc[row, cols].to_numpy()
+    return out
+
+
 def _latin1(df: pd.DataFrame) -> tuple[bytes, list[str]]:
     return with_header(df, ["time", "Geschw_ü", *CONTRACT[2:]]).encode("latin-1"), ["--columns", "vel=geschw_ü"]
 
@@ -201,6 +209,10 @@ CASES: list[Case] = [
     Case("vehicle never moves", "constant", lambda d: plain(d.assign(vel=0.0, acc=0.02)),
          Reject("vel", None, "never moves"), SHORT, Accept()),
     Case("no braking (brk all 0)", "constant", lambda d: plain(d.assign(brk=0.0)), Accept()),
+    Case("logger froze for 20 s while driving (every channel held)", "constant", lambda d: plain(_held(d, 2000, 400)),
+         Accept(note="held or interpolated by the logger")),
+    Case("acc written as 0 throughout (no sensor)", "constant", lambda d: plain(d.assign(acc=0.0)),
+         Reject("acc", None, "no accelerometer reading")),
     # size
     Case("empty file", "size", lambda d: ("", []), Reject(None, None, "empty file")),
     Case("blank lines only", "size", lambda d: ("\n\n \n", []), Reject(None, None, "empty file")),

@@ -170,7 +170,22 @@ def variants(draw, base: pd.DataFrame) -> Variant:
         df[c] = df[c].iloc[draw(st.integers(0, n - 1))]
     if not (df["vel"] > 0).any():
         return Variant(kind, df, expect=Reject("vel", None, "never moves"))
+    if "acc" in cols and _varies_unlike(df):  # a constant acc while the speed changes: no accelerometer (rule 11)
+        return Variant(kind, df, expect=Reject("acc", None, "no accelerometer reading"))
     return Variant(kind, df)
+
+
+def _varies_unlike(df: pd.DataFrame) -> bool:
+    """dv/dt (centred over +-1 s) minus acc varies by more than FILL_MISMATCH_MPS2 RMS over the drive, and most
+    rows move: rule 11's refusal of an acc that is a line (here a constant) not following the speed."""
+    from phvehicle.datasets.fills import FILL_MISMATCH_MPS2, FILL_MOVING_MPS
+
+    t, v, a = (df[c].to_numpy(dtype=float) for c in ("time", "vel", "acc"))
+    if v.mean() < FILL_MOVING_MPS:
+        return False
+    k = 20  # 1 s at 20 Hz
+    d = (v[2 * k:] - v[:-2 * k]) / (t[2 * k:] - t[:-2 * k]) - a[k:-k]
+    return bool(np.sqrt(np.mean((d - d.mean()) ** 2)) > FILL_MISMATCH_MPS2)
 
 
 @pytest.fixture(scope="module")

@@ -122,8 +122,9 @@ def test_too_little_driving_is_refused(tmp_path, capsys):
     n_stand, n_move = 12000, 600
     vel = np.r_[np.zeros(n_stand), np.full(n_move, 90.0)]
     n = vel.size
+    acc = np.random.default_rng(0).normal(0.0, 0.05, n)  # a sensor's noise: a constant acc is no reading (rule 11)
     df = pd.DataFrame({"time": np.arange(n) * 0.05, "vel": vel, "trq": np.where(vel > 0, 80.0, 0.0), "brk": 0.0,
-                       "gear": np.where(vel > 0, 6, 0), "alt": 200.0, "acc": 0.0})
+                       "gear": np.where(vel > 0, 6, 0), "alt": 200.0, "acc": acc})
     path = tmp_path / "standing.csv"
     path.write_text(csv_text(df))
     o = cli(["fit", path, "--out", tmp_path / "r", "--no-blackbox"], capsys)

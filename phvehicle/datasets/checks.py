@@ -137,19 +137,29 @@ def drop_reverse(
         why.append(f"gear {REVERSE_GEAR}")
     if not reverse.any():
         return values, segment
-    moving = np.abs(vel) > NEGATIVE_SPEED_NOISE
-    share = float(np.sum(reverse & moving)) / max(int(np.sum(moving)), 1)
+    share = moving_share(reverse, np.abs(vel) > NEGATIVE_SPEED_NOISE)
     if share > MAX_REVERSE_SHARE:
         raise DataError(
             f"{rows.source}: column 'vel': reversing ({' or '.join(why)}) in {share:.0%} of the moving rows, "
             f"{rows.lines(reverse)}, min speed {vel.min():.4g}; is the speed's sign convention flipped? "
             f"The model needs forward speed >= 0"
         )
-    keep = np.flatnonzero(~reverse)
     notes.append(
         f"{rows.source}: column 'vel': reversing ({' or '.join(why)}) in {rows.lines(reverse)}; dropped (the "
         f"model is one of forward motion), each dropped block starts a new segment"
     )
+    return drop_blocks(values, segment, rows, reverse)
+
+
+def moving_share(mask: np.ndarray, moving: np.ndarray) -> float:
+    """The share of the moving rows in `mask` (0 when nothing moves)."""
+    return float(np.sum(mask & moving)) / max(int(np.sum(moving)), 1)
+
+
+def drop_blocks(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows,
+                drop: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Drop the rows of `drop`; each dropped block starts a new segment. Updates `rows.kept`."""
+    keep = np.flatnonzero(~drop)
     rows.kept = rows.kept[keep]
     breaks = np.concatenate([[0], np.cumsum((np.diff(keep) > 1) | (np.diff(segment[keep]) != 0))]) if keep.size else keep
     return {k: v[keep] for k, v in values.items()}, breaks.astype(np.int64)

@@ -20,6 +20,7 @@ from .checks import Rows, check_units, check_values, drop_repeated, drop_reverse
 from .clock import check_time, regrid, spread_coarse_stamps
 from .columns import NONE, check_column_map, parse_column_map, select_columns
 from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
+from .fills import drop_fills
 from .multirate import fill_multirate
 from .schema import ABSENT_MEANING, ALT_WINDOW_COLUMNS, DT, GENERIC_COLUMNS, TRUTH_PREFIX, DataError, Drive, Trip
 
@@ -211,6 +212,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     values, segment = drop_repeated(values, segment, rows, notes)
     check_values(values, rows, notes)
     segment, needs_regrid = check_time(values, segment, rows, notes)
+    values, segment = drop_fills(values, segment, rows, notes)
     check_units(values, segment, rows)
     if needs_regrid:
         values, segment = regrid(values, segment, rows, notes)
