@@ -445,3 +445,19 @@ def test_inspect_reports_conversions_trips_bias_and_frame(tmp_path: Path, capsys
     assert re.search(r"b\* t1.csv: [+-]\d\.\d{5} m/s\^2 \(whole trip, 3000 samples" + speed, out)
     assert "on the samples b* was estimated on (eq. 35): raw " in out
     assert "split files:1" in out and "accelerometer frame: " in out
+
+
+def test_kappa_outside_zero_one_takes_the_nearest_physical_frame(sim30) -> None:
+    """No sensor senses gravity negatively or more than fully: an estimate outside 0..1 (beyond 2 s.e.) is not
+    used as a grade gain; the nearest of 0 and 1 is, with a warning. Inside, the estimate is used (partial)."""
+    from phvehicle.datasets.accframe import decide
+    from phvehicle.datasets.preprocessing import prepare
+
+    below, above, inside = decide("auto", -0.15, 0.023, 1000), decide("auto", 1.3, 0.05, 500), decide("auto", 0.5, 0.05, 500)
+    assert (below.decision, below.kappa, below.outside) == ("kinematic", 0.0, True) and "outside 0..1" in below.reason
+    assert (above.decision, above.kappa, above.outside) == ("specific", 1.0, True)
+    assert (inside.decision, inside.kappa, inside.outside) == ("partial", 0.5, False)
+    assert not decide("auto", -0.03, 0.02, 1000).outside  # within the tolerance of 0: plain kinematic
+    prep = prepare(sim_drive(sim30, -0.3))  # acc = dv/dt - 0.3 g h' + bias: a sign the physics rules out
+    assert prep.acc_frame.decision == "kinematic" and prep.acc_frame.kappa_hat < -0.2
+    assert any("outside 0..1" in w for w in prep.warnings)

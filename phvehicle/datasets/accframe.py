@@ -2,7 +2,7 @@
 
 A longitudinal accelerometer measures specific force: on a slope it reads a_k = dv/dt + kappa g h'(s_k) + b
 with kappa = 1, unless the logger compensates gravity (kappa = 0, the kinematic acceleration the paper's
-eq. (34) assumes); partial compensation gives 0 < kappa < 1. Over windows of W seconds inside one segment,
+eq. (34) assumes); partial compensation gives 0 < kappa < 1, and no sensor has a kappa outside 0..1. Over windows of W seconds inside one segment,
 
     e_w = mean_w(a) - (v_end - v_start) / W = b_trip + kappa g mean_w(h') + noise,
 
@@ -44,6 +44,14 @@ class AccFrame:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def outside(self) -> bool:
+        """The estimate lies outside the physical 0..1 by more than the decision's tolerance."""
+        if self.kappa_hat is None or self.kappa_se is None:
+            return False
+        tol = max(Z * self.kappa_se, KAPPA_TOLERANCE)
+        return self.kappa_hat < -tol or self.kappa_hat > 1.0 + tol
 
     def describe(self) -> str:
         est = (f"kappa = {self.kappa_hat:.3f} +- {self.kappa_se:.3f} (1 s.e., {self.windows} windows of "
@@ -125,6 +133,12 @@ def decide(requested: str, kappa: float, se: float, windows: int) -> AccFrame:
     if near1:
         return AccFrame(requested, 1.0, "specific", f"kappa is within {Z:g} s.e. (or {KAPPA_TOLERANCE:g}) of 1 "
                         "(a raw accelerometer)", **est)
+    if not 0.0 < kappa < 1.0:  # a sensitivity to gravity lies in 0..1: the nearest physical frame
+        bound, decision = (0.0, "kinematic") if kappa < 0.0 else (1.0, "specific")
+        return AccFrame(requested, bound, decision, f"kappa lies outside 0..1, the range of a sensor's gravity "
+                        f"sensitivity, by more than {Z:g} s.e. and {KAPPA_TOLERANCE:g}: something other than gravity "
+                        "follows the grade (an altitude profile shifted or scaled against the speed, a speed error on "
+                        f"slopes); the nearest physical value {bound:g} is used, not the estimate", **est)
     return AccFrame(requested, float(kappa), "partial", f"kappa differs from 0 and 1 by more than {Z:g} s.e. and "
                     f"{KAPPA_TOLERANCE:g}; the estimate is used as a grade gain in the target (eq. 34a)", **est)
 
