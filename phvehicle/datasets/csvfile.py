@@ -20,6 +20,7 @@ import pandas as pd
 from . import units
 from .clock import ACCEPTED_STAMPS, parse_stamps, stamp_format
 from .columns import label
+from .compressed import compression, open_text
 from .schema import DataError, first_rows
 
 _DELIMITERS = (",", ";", "\t")
@@ -80,7 +81,7 @@ def sniff(path: Path, encoding: str) -> Header:
 
 def _first_line_header(path: Path, encoding: str) -> tuple[Header, list[str], bool]:
     """The first non-comment line as the header, the 20 lines after it, and whether it was a `#` line."""
-    with open(path, encoding=encoding, newline="") as fh:
+    with open_text(path, encoding) as fh:
         skip, line, comment = 0, "", None
         while True:
             line = fh.readline()
@@ -121,7 +122,7 @@ def _find_header(path: Path, encoding: str, first: Header) -> Header | None:
     header; otherwise the nearest text line naming that many columns is the header. Lines before the header
     are a preamble.
     """
-    with open(path, encoding=encoding, newline="") as fh:
+    with open_text(path, encoding) as fh:
         head = [s.lstrip("\ufeff") if i == 0 else s for i, s in enumerate(itertools.islice(fh, HEAD_LINES))]
     start = first.skip - 1  # index of the first header candidate
     for sep in dict.fromkeys((first.sep, *_DELIMITERS)):
@@ -330,9 +331,9 @@ def read_table(path: Path, encoding: str, header: Header, selected: dict[str, in
                    usecols=[f"c{i}" for i in sorted(set(selected.values()))], skip_blank_lines=False,
                    skipinitialspace=True, index_col=False, engine="c")
     try:
-        if not header.line:
-            return pd.read_csv(path, skiprows=header.skip, encoding=encoding, **options)
-        with open(path, encoding=encoding, newline="") as fh:
+        if not header.line and compression(path) is None:
+            return pd.read_csv(path, skiprows=header.skip, encoding=encoding, compression=None, **options)
+        with open_text(path, encoding) as fh:
             for _ in range(header.skip):
                 fh.readline()
             return pd.read_csv(fh, **options)

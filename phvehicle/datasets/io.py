@@ -19,6 +19,7 @@ from . import derived_acc, units
 from .checks import Rows, check_units, check_values, drop_repeated, drop_reverse, handle_invalid
 from .clock import check_time, regrid, spread_coarse_stamps
 from .columns import NONE, check_column_map, parse_column_map, select_columns
+from .compressed import DECOMPRESSION_ERRORS, compression, log_files
 from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
 from .fills import drop_fills
 from .multirate import fill_multirate
@@ -127,10 +128,11 @@ def _source_files(root: Path) -> tuple[list[Path], bool]:
     train, validation = root / BENCHMARK_TRAIN, root / BENCHMARK_VALIDATION
     if train.is_file() and validation.is_file():
         return [train, validation], True
-    files = sorted(p for p in root.glob("*.csv") if p.is_file())
+    files = log_files(root)
     if not files:
         raise DataError(
-            f"{root}: folder holds no *.csv file (nor {BENCHMARK_TRAIN} and {BENCHMARK_VALIDATION})"
+            f"{root}: folder holds no *.csv file (nor .csv.gz, .csv.bz2, .csv.xz, .csv.zip; nor {BENCHMARK_TRAIN} "
+            f"and {BENCHMARK_VALIDATION})"
         )
     return files, False
 
@@ -179,8 +181,15 @@ def _load_file(path: Path, opts: _Options) -> _Piece:
             piece = _load_encoded(path, encoding, opts)
         except UnicodeDecodeError:
             continue
+        except DECOMPRESSION_ERRORS as exc:
+            kind = compression(path)
+            if kind is None:
+                raise
+            raise DataError(f"{path}: damaged {kind} file ({exc})") from exc
         if encoding != ENCODINGS[0]:
             piece.notes.append(f"{path}: not valid UTF-8, decoded as Latin-1")
+        if (kind := compression(path)) is not None:
+            piece.notes.append(f"{path}: {kind}-compressed, read as the CSV it holds")
         return piece
     raise AssertionError("unreachable: latin-1 decodes every byte")  # pragma: no cover
 

@@ -7,6 +7,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from phvehicle.datasets.compressed import log_files
 from phvehicle.datasets.schema import DataError
 
 REQUIRED = ("vehicle", "path")
@@ -48,7 +49,7 @@ def read_inputs(source: Path) -> list[Vehicle]:
 def _from_folder(root: Path) -> list[Vehicle]:
     vehicles = []
     for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        files = sorted(p for p in sub.glob("*.csv") if p.is_file())
+        files = log_files(sub)
         if not files:
             continue
         _check_name(sub.name, f"{sub}: folder name")
