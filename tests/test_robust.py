@@ -325,3 +325,19 @@ def test_braking_evidence_separates_braking_from_coasting_at_the_floor():
     few = np.zeros(n, dtype=bool)
     few[:20] = True
     assert not braking_evidence(braking, residuals_b, few)["braking"]  # 20 windows: no evidence either way
+
+
+def test_the_regressor_cache_is_an_eighth_of_the_machine_memory():
+    """Above CACHE_BYTES every IRLS iteration rebuilds the regressors (on a 974 km folder, 767,557 windows of
+    102 parameters: 454 s of stage 1 at the former fixed 256 MiB, 48 s cached); the cache is sized from the
+    machine, 256 MiB-4 GiB."""
+    from pathlib import Path
+
+    import pytest
+
+    meminfo = Path("/proc/meminfo")
+    if not meminfo.is_file():
+        pytest.skip("no /proc/meminfo to check the machine's memory against")
+    total = int(next(line.split()[1] for line in meminfo.read_text().splitlines() if line.startswith("MemTotal:"))) * 1024
+    expected = min(robust.CACHE_MAX_BYTES, max(robust.CACHE_MIN_BYTES, total // 8))
+    assert abs(robust.CACHE_BYTES - expected) <= 0.01 * expected  # sysconf counts pages, MemTotal kernel-reserved memory

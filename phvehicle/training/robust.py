@@ -20,6 +20,7 @@ relative change is at most ACC = 1e-4 (MASS::rlm) or after MAX_ITER iterations. 
 
 from __future__ import annotations
 
+import os
 from typing import Callable
 
 import numpy as np
@@ -40,7 +41,18 @@ ACC = 1e-4
 # The iterations solve the normal equations while cond(Phi^T W Phi / sum w + lambda I) <= GRAM_MAX_COND
 # (the solution then keeps ~8 of float64's 16 digits); above it, the QR path.
 GRAM_MAX_COND = 1e8
-CACHE_BYTES = 256 * 2 ** 20  # regressor blocks are kept in memory below this size, rebuilt above it
+def _cache_bytes() -> int:
+    """Regressor blocks are kept in memory below this size, rebuilt every iteration above it: an eighth of the
+    machine's memory (a fleet runs a few vehicles at once), at most 4 GiB, at least 256 MiB (without sysconf)."""
+    try:
+        physical = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return CACHE_MIN_BYTES
+    return int(min(CACHE_MAX_BYTES, max(CACHE_MIN_BYTES, physical // 8)))
+
+
+CACHE_MIN_BYTES, CACHE_MAX_BYTES = 256 * 2 ** 20, 4 * 2 ** 30
+CACHE_BYTES = _cache_bytes()
 DOWNWEIGHTED = 0.5  # a window with w below this counts as downweighted in the report
 # An unexplained braking event ramps in and out (brake pressure rise and release take 0.2-0.5 s): the
 # windows next to a rejected one belong to the same event but have residuals the bisquare does not reject.
