@@ -28,6 +28,7 @@ Z = 2.0  # a hypothesis kappa = 0 or 1 is kept when within Z standard errors
 # ... or within this much: 0.05 g h' is 0.025 m/s^2 on a 5 % grade, the size of an accelerometer's bias, and a
 # 1-2 % speed-scale error or a mounting pitch shifts the estimate by about 0.01-0.03 without any gravity in it
 KAPPA_TOLERANCE = 0.05
+FLAT_GRADE_RMS = 0.003  # RMS of h'(s) over the training part below which a route is flat: no grade to regress on
 
 
 @dataclass(frozen=True)
@@ -110,8 +111,8 @@ def estimate_kappa(e: np.ndarray, x: np.ndarray, grp: np.ndarray) -> tuple[float
     return kappa, se
 
 
-def decide(requested: str, kappa: float, se: float, windows: int) -> AccFrame:
-    """The frame used: as requested, or (auto) from the estimate."""
+def decide(requested: str, kappa: float, se: float, windows: int, grade_rms: float | None = None) -> AccFrame:
+    """The frame used: as requested, or (auto) from the estimate; kinematic on a flat route (`grade_rms`)."""
     if requested not in FRAMES:
         raise DataError(f"--acc-frame {requested!r}: expected one of {', '.join(FRAMES)}")
     est = dict(kappa_hat=None if np.isnan(kappa) else kappa, kappa_se=None if np.isnan(se) else se, windows=windows)
@@ -122,6 +123,10 @@ def decide(requested: str, kappa: float, se: float, windows: int) -> AccFrame:
     if np.isnan(kappa) or np.isnan(se):
         return AccFrame(requested, 0.0, "kinematic", f"too little driving to estimate kappa (< {MIN_WINDOWS} windows); "
                         "the paper's kinematic acceleration is assumed", **est)
+    if grade_rms is not None and grade_rms < FLAT_GRADE_RMS:  # the slope of e on ~0 is noise, its s.e. too
+        return AccFrame(requested, 0.0, "kinematic", f"a flat route (grade RMS {grade_rms:.2%} < {FLAT_GRADE_RMS:.1%} "
+                        "on the training part): no grade to tell gravity by; the paper's kinematic acceleration is "
+                        "assumed", **est)
     near0 = abs(kappa) <= max(Z * se, KAPPA_TOLERANCE)
     near1 = abs(kappa - 1.0) <= max(Z * se, KAPPA_TOLERANCE)
     if near0 and near1:

@@ -364,7 +364,8 @@ def _acc_frame(drive: Drive, a: np.ndarray, v: np.ndarray, grade: np.ndarray | N
         return no_altitude(requested, drive.source)
     e, x, grp = window_residuals(a, v, grade, seg, drive.trip_index(), train, drive.dt)
     k, se = estimate_kappa(e, x, grp)
-    return decide(requested, k, se, int(e.size))
+    grade_rms = float(np.sqrt(np.mean(grade[train] ** 2))) if train.any() else None
+    return decide(requested, k, se, int(e.size), grade_rms)
 
 
 def summary(prep: Prepared) -> dict[str, Any]:

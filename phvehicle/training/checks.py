@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from phvehicle.datasets.accframe import FLAT_GRADE_RMS
 from phvehicle.datasets.preprocessing import distance_splits, road_coordinate
 from phvehicle.datasets.schema import DataError
 
@@ -18,7 +19,6 @@ MIN_FIT_KM = 2.0
 MIN_MOVING_SAMPLES = 400  # 20 s of driving (v >= min_speed) in the training segment
 MIN_SPEED_RANGE_MPS = 1.0  # speed must vary at least this much over the training segment
 STANDSTILL_WARN = 0.5  # warn when the vehicle stands still in more than this share of samples
-FLAT_GRADE_RMS = 0.003  # RMS of h'(s) over the training segment below which the route is flat
 FLAT_WINDOW_RMS_M = 0.1  # the same for the benchmark's local altitude window (alt1..alt21)
 ILL_CONDITIONED = 1e6  # stage-1 condition number above which fit warns
 
