@@ -454,12 +454,12 @@ def test_kappa_outside_zero_one_takes_the_nearest_physical_frame(sim30) -> None:
     from phvehicle.datasets.preprocessing import prepare
 
     below, above, inside = decide("auto", -0.15, 0.023, 1000), decide("auto", 1.3, 0.05, 500), decide("auto", 0.5, 0.05, 500)
-    assert (below.decision, below.kappa, below.outside) == ("kinematic", 0.0, True) and "outside 0..1" in below.reason
-    assert (above.decision, above.kappa, above.outside) == ("specific", 1.0, True)
-    assert (inside.decision, inside.kappa, inside.outside) == ("partial", 0.5, False)
-    assert not decide("auto", -0.03, 0.02, 1000).outside  # within the tolerance of 0: plain kinematic
+    assert (below.decision, below.kappa, below.bounded) == ("kinematic", 0.0, True) and "outside 0..1" in below.reason
+    assert (above.decision, above.kappa, above.bounded) == ("specific", 1.0, True)
+    assert (inside.decision, inside.kappa, inside.bounded) == ("partial", 0.5, False)
+    assert not decide("auto", -0.03, 0.02, 1000).bounded  # within the tolerance of 0: plain kinematic
     flat = decide("auto", -1589.0, 376.0, 53, grade_rms=0.0)  # a log whose altitude never changes
-    assert (flat.decision, flat.kappa) == ("kinematic", 0.0) and "a flat route" in flat.reason
+    assert (flat.decision, flat.kappa, flat.bounded) == ("kinematic", 0.0, False) and "a flat route" in flat.reason
     assert decide("specific", 0.3, 0.1, 100, grade_rms=0.0).kappa == 1.0  # a stated frame stands
     prep = prepare(sim_drive(sim30, -0.3))  # acc = dv/dt - 0.3 g h' + bias: a sign the physics rules out
     assert prep.acc_frame.decision == "kinematic" and prep.acc_frame.kappa_hat < -0.2

@@ -42,17 +42,10 @@ class AccFrame:
     kappa_hat: float | None = None
     kappa_se: float | None = None
     windows: int = 0
+    bounded: bool = False  # the estimate lay outside 0..1: the nearer bound is used instead
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-    @property
-    def outside(self) -> bool:
-        """The estimate lies outside the physical 0..1 by more than the decision's tolerance."""
-        if self.kappa_hat is None or self.kappa_se is None:
-            return False
-        tol = max(Z * self.kappa_se, KAPPA_TOLERANCE)
-        return self.kappa_hat < -tol or self.kappa_hat > 1.0 + tol
 
     def describe(self) -> str:
         est = (f"kappa = {self.kappa_hat:.3f} +- {self.kappa_se:.3f} (1 s.e., {self.windows} windows of "
@@ -143,7 +136,7 @@ def decide(requested: str, kappa: float, se: float, windows: int, grade_rms: flo
         return AccFrame(requested, bound, decision, f"kappa lies outside 0..1, the range of a sensor's gravity "
                         f"sensitivity, by more than {Z:g} s.e. and {KAPPA_TOLERANCE:g}: something other than gravity "
                         "follows the grade (an altitude profile shifted or scaled against the speed, a speed error on "
-                        f"slopes); the nearest physical value {bound:g} is used, not the estimate", **est)
+                        f"slopes); the nearest physical value {bound:g} is used, not the estimate", **est, bounded=True)
     return AccFrame(requested, float(kappa), "partial", f"kappa differs from 0 and 1 by more than {Z:g} s.e. and "
                     f"{KAPPA_TOLERANCE:g}; the estimate is used as a grade gain in the target (eq. 34a)", **est)
 

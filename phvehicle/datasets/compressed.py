@@ -48,7 +48,9 @@ def open_text(path: Path, encoding: str) -> TextIO:
         raise DataError(f"{path}: zip archive holds {len(members)} files ({', '.join(m.filename for m in members[:5])}"
                         f"{', ...' if len(members) > 5 else ''}); a log file is one CSV: unzip it and give the "
                         "folder instead")
-    return io.TextIOWrapper(archive.open(members[0]), encoding=encoding, newline="")
+    member = archive.open(members[0])
+    archive.close()  # the open member keeps the file until it is closed itself
+    return io.TextIOWrapper(member, encoding=encoding, newline="")
 
 
 def is_log(path: Path) -> bool:

@@ -33,20 +33,25 @@ MAX_DEAD_SHARE = 0.5  # acc not following the speed in more of the moving rows t
 CHANNELS = ("vel", "acc", "trq", "brk", "alt", "rpm")
 
 
+def _rounding(x: np.ndarray) -> float:
+    """Differences below this are float rounding, not steps of the signal."""
+    return 1e-9 * max(float(np.max(np.abs(x))), 1.0)
+
+
 def _resolution(x: np.ndarray) -> float:
     """The smallest step between samples above float rounding: the logger's resolution. A signal that steps in
     fewer than MIN_STEPPING of its samples is piecewise constant (a synthetic or a state signal), whose smallest
     step is a jump, not a resolution: 0 then, so that only exact lines count."""
     steps = np.abs(np.diff(x))
-    steps = steps[steps > 1e-9 * max(float(np.max(np.abs(x))), 1e-12)]
+    steps = steps[steps > _rounding(x)]
     return float(steps.min()) if steps.size >= MIN_STEPPING * max(x.size - 1, 1) else 0.0
 
 
-def _linear(x: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """linear[k]: samples k-1, k, k+1 lie on a line to within the resolution (divided differences, any spacing)."""
+def _linear(x: np.ndarray, t: np.ndarray, q: float) -> np.ndarray:
+    """linear[k]: samples k-1, k, k+1 lie on a line to within the resolution q (divided differences, any spacing)."""
     dt = np.diff(t)
     slope = np.diff(x) / dt
-    tol = RESOLUTION_TOL * _resolution(x) + 1e-9 * max(float(np.max(np.abs(x))), 1.0)
+    tol = RESOLUTION_TOL * q + _rounding(x)
     inner = np.abs(np.diff(slope)) * 0.5 * (dt[1:] + dt[:-1]) <= tol
     return np.concatenate([[False], inner, [False]])
 
@@ -57,17 +62,16 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
 
 
-def _noisy(x: np.ndarray, moving: np.ndarray) -> bool:
-    """A measured signal: its noise is well above its resolution (median |second difference| while moving
+def _noisy(x: np.ndarray, q: float, moving: np.ndarray) -> bool:
+    """A measured signal: its noise is well above its resolution q (median |second difference| while moving
     above NOISE_STEPS steps). A smooth or heavily filtered one is not, and may be a line for seconds."""
-    q = _resolution(x)
     d2 = np.abs(np.diff(x, 2))[moving[1:-1]]
     return bool(q > 0 and d2.size and np.median(d2) > NOISE_STEPS * q)
 
 
 def _constant(x: np.ndarray) -> np.ndarray:
     """constant[k]: samples k-1, k, k+1 are equal (to float rounding): a record repeated."""
-    same = np.abs(np.diff(x)) <= 1e-9 * max(float(np.max(np.abs(x))), 1.0)
+    same = np.abs(np.diff(x)) <= _rounding(x)
     return np.concatenate([[False], same[1:] & same[:-1], [False]])
 
 
@@ -107,21 +111,23 @@ def drop_fills(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows,
     t = values["time"] if "time" in values else np.arange(n) * DT
     vel = values["vel"]
     logged_acc = "acc" in values
-    lines = {c: _linear(values[c], t) for c in CHANNELS if c in values}
+    present = [c for c in CHANNELS if c in values]
     dead = np.zeros(n, dtype=bool)  # acc on a line that does not follow the speed
     noiseless = np.zeros(n, dtype=bool)  # a measured acc (noise elsewhere) on a line
-    measured = logged_acc and _noisy(values["acc"], vel >= FILL_MOVING_MPS)
     worst = 0.0
-    for lo, hi in _long_moving(lines["acc"], segment, t, vel, FILL_MIN_S) if logged_acc else []:
-        rms = _mismatch(vel, values["acc"], t, lo, hi)
-        if rms > FILL_MISMATCH_MPS2:
-            dead[lo:hi] = True
-            worst = max(worst, rms)
-        elif measured:
-            noiseless[lo:hi] = True
+    if logged_acc:
+        q = _resolution(values["acc"])
+        measured = _noisy(values["acc"], q, vel >= FILL_MOVING_MPS)
+        for lo, hi in _long_moving(_linear(values["acc"], t, q), segment, t, vel, FILL_MIN_S):
+            rms = _mismatch(vel, values["acc"], t, lo, hi)
+            if rms > FILL_MISMATCH_MPS2:
+                dead[lo:hi] = True
+                worst = max(worst, rms)
+            elif measured:
+                noiseless[lo:hi] = True
     held = np.zeros(n, dtype=bool)  # with acc: every channel repeated; without: every channel on a line
-    present = [c for c in CHANNELS if c in values]
-    every = np.logical_and.reduce([_constant(values[c]) if logged_acc else lines[c] for c in present])
+    every = np.logical_and.reduce([_constant(values[c]) if logged_acc else _linear(values[c], t, _resolution(values[c]))
+                                   for c in present])
     for lo, hi in _long_moving(every, segment, t, vel, FILL_MIN_S if logged_acc else FILL_MIN_S_NO_ACC):
         if not (lo == 0 and hi == n):  # a file constant throughout is rule 10's, not a fill of anything
             held[lo:hi] = True

@@ -321,7 +321,7 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
         window_inconsistency=window_inconsistency(acc_bar, v, seg, dt), warnings=warnings,
         trip_bias=trips, acc_frame=frame,
     )
-    if frame.decision != "kinematic" or frame.outside:
+    if frame.decision != "kinematic" or frame.bounded:
         warnings.append(f"accelerometer frame: {frame.describe()}")
     prepared.scales = normalisation(drive, grade, acc_bar, splits.train, warnings)
     return prepared
