@@ -206,3 +206,89 @@ def test_slope_replicates_give_a_calibrated_payload_interval():
     assert 0.7 < ratio < 1.4, ratio
     dm = interval(1500.0 * (0.9 / g - 1.0), payload_samples(reps / 0.9, 1500.0), "kg")
     assert dm.lo < 0.0 < dm.hi  # the trip carries no payload (gain = the reference's 0.9)
+
+
+def _trip_problem(rng: np.random.Generator, n_trips: int, spread: float):
+    """y = a_trip + 0.5 x + 0.1 noise over n_trips trips of 10 cells x 50 windows: the cell sums of the
+    regression on [1, x] (bootstrap.Pieces) and the cells (one per block), with each trip's intercept."""
+    cells_per, per_cell = 10, 50
+    a = 1.0 + spread * rng.standard_normal(n_trips)
+    n_cells = n_trips * cells_per
+    gram, rhs = np.zeros((n_cells, 2, 2)), np.zeros((n_cells, 2))
+    for c in range(n_cells):
+        x = rng.standard_normal(per_cell)
+        phi = np.column_stack([np.ones(per_cell), x])
+        y = a[c // cells_per] + 0.5 * x + 0.1 * rng.standard_normal(per_cell)
+        gram[c], rhs[c] = phi.T @ phi, phi.T @ y
+    pieces = bs.Pieces(gram, rhs, np.zeros((n_cells, 2)), np.full(n_cells, float(per_cell)),
+                       np.full(2, -np.inf), np.full(2, np.inf), {"c0": slice(0, 1), "x": slice(1, 2)})
+    first = np.arange(n_cells) * per_cell
+    trip = np.repeat(np.arange(n_trips), cells_per)
+    cells = bs.Cells(first, first + per_cell, trip, np.repeat(np.arange(n_cells), per_cell), 200.0, 1)
+    return pieces, cells, a
+
+
+def test_resampling_whole_trips_sees_the_spread_between_them():
+    """Trips whose intercepts differ (payload, wind): resampling whole trips gives the intercept the standard
+    error of a mean over trips, sd(a) / sqrt(n), which the bootstrap within each trip misses by far."""
+    pieces, cells, a = _trip_problem(np.random.default_rng(11), 30, 0.2)
+    between = bs.weighted_thetas(pieces, bs.trip_multiplicities(cells.trip, 400, 7), 0.0)[:, 0]
+    within = bs.replicate_thetas(pieces, bs.draw_blocks(cells, 400, 7), 0.0)[:, 0]
+    expected = np.std(a, ddof=1) / np.sqrt(a.size)
+    assert 0.75 < np.std(between, ddof=1) / expected < 1.3, (np.std(between, ddof=1), expected)
+    assert np.std(within, ddof=1) < 0.1 * expected
+    assert abs(bs.full_theta(pieces, 0.0)[0] - a.mean()) < 0.01
+
+
+def test_trip_multiplicities_draw_whole_trips():
+    """Every replicate holds n trips (with repeats), every cell of a trip as often as its trip, and cells of
+    trip -1 (no training windows) never; the same seed gives the same draws."""
+    trip = np.repeat(np.array([0, 1, -1, 2, 3]), [3, 2, 4, 1, 5])
+    m = bs.trip_multiplicities(trip, 50, 3)
+    assert m.shape == (50, trip.size)
+    assert np.all(m[:, trip == -1] == 0)
+    per_trip = np.stack([m[:, np.flatnonzero(trip == t)[0]] for t in range(4)], axis=1)
+    assert np.all(per_trip.sum(axis=1) == 4)
+    for t in range(4):
+        assert np.all(m[:, trip == t] == per_trip[:, [t]])
+    assert np.array_equal(m, bs.trip_multiplicities(trip, 50, 3))
+    assert per_trip.std() > 0  # not every trip once
+
+
+def _as_trips(drive: Drive, n: int) -> Drive:
+    """The drive cut into n files of equal length, each its own segment and trip (per-trip b*)."""
+    from dataclasses import replace
+
+    from phvehicle.datasets.schema import Trip
+
+    f = drive.frame.copy()
+    bounds = np.linspace(0, len(f), n + 1).astype(int)
+    f["segment"] = np.repeat(np.arange(n), np.diff(bounds))
+    return replace(drive, frame=f, trips=[Trip(f"trip{i:02d}.csv", int(a), int(b))
+                                          for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))])
+
+
+@pytest.mark.parametrize("files", [8, 18])
+def test_between_trip_intervals_need_ten_training_trips(files: int):
+    """With 10 or more training trips stage 1 also gets intervals from resampling whole trips; on trips cut
+    from one drive their standard errors are of the block bootstrap's order (0.5-3 times). Fewer: none, and why."""
+    from phvehicle.report.uncertainty_md import between_trips_lines
+    from phvehicle.training.uncertainty import MIN_TRIPS
+
+    fit = _stage1(_as_trips(default_drive(), files), replicates=100)
+    note = fit.u.method["between_trips"]
+    if files == 8:  # 5 of them train (the paper's 36 of 55.7 km)
+        assert fit.u.between_trips == {} and note.startswith("not computed:") and f"fewer than {MIN_TRIPS}" in note
+        assert between_trips_lines({"method": fit.u.method}) == ["", f"Between trips: {note}."]
+        return
+    trained = int(note.split()[0])
+    assert MIN_TRIPS <= trained < files
+    for key in ("road_load_A_N", "road_load_C_N_per_mps2", "drive_gain_g3"):
+        b, w = fit.u.intervals[key], fit.u.between_trips[key]
+        assert w.value == b.value and w.lo <= w.value <= w.hi
+        assert 0.5 < w.se / b.se < 3.0, (key, w.se, b.se)
+    u = {"method": fit.u.method, "intervals": {k: iv.to_dict() for k, iv in fit.u.intervals.items()},
+         "between_trips": {k: iv.to_dict() for k, iv in fit.u.between_trips.items()}}
+    lines = between_trips_lines(u)
+    assert f"{trained} training trips" in lines[1]
+    assert any(line.startswith("| road load A = M c0 |") for line in lines)

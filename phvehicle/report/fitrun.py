@@ -96,7 +96,8 @@ def uncertainty_block(result: FitResult) -> dict[str, Any]:
         return {"note": f"block bootstrap {why}", "stage2_residual": "no interval"}
     return {"method": u.method, "intervals": {k: iv.to_dict() for k, iv in u.intervals.items()},
             "not_identified": dict(u.flags), "width_fraction": WIDTH_FRACTION, "excitation": u.excitation,
-            "stage2_residual": u.method["stage2_residual"]}
+            "stage2_residual": u.method["stage2_residual"],
+            "between_trips": {k: iv.to_dict() for k, iv in u.between_trips.items()}}
 
 
 def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: Path, *, force: bool = False,

@@ -42,10 +42,28 @@ def uncertainty_section(m: Mapping[str, Any]) -> list[str]:
         ok = "**no**" if key in flags else ("not flagged" if key.startswith("b_star") else "yes")
         lines.append(f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | {iv['lo']:.4g} to {iv['hi']:.4g} | "
                      f"{iv['unit']} | {ok} |")
+    lines += between_trips_lines(u)
     lines += ["", f"Not identified: a 95 % interval wider than {u['width_fraction']:.0%} of the value, or reaching "
               "the parameter's bound (docs/uncertainty.md in the phvehicle sources)."]
     lines += [""] + ([f"- {r}" for r in flags.values()] if flags else ["- every parameter above is identified"])
     lines += excitation_lines(u.get("excitation") or {})
+    return lines
+
+
+def between_trips_lines(u: Mapping[str, Any]) -> list[str]:
+    """The intervals from resampling whole trips, beside the block bootstrap's (or why there are none)."""
+    between, note = u.get("between_trips") or {}, u["method"].get("between_trips")
+    if not between:
+        return ["", f"Between trips: {note}."] if note else []
+    lines = ["", f"**Between trips** ({note}): how far another set of this vehicle's trips could move each quantity "
+             "(payload, wind, tyres and routes differ from trip to trip; the block bootstrap above resamples within "
+             "each trip and does not see it).", "",
+             "| quantity | value | SE between trips | 95 % interval between trips | SE in blocks |", "|---|---|---|---|---|"]
+    for key, iv in sorted(between.items(), key=lambda kv: not kv[0].startswith("road_load")):
+        block = (u.get("intervals") or {}).get(key)
+        lines.append(f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | {iv['lo']:.4g} to {iv['hi']:.4g} | "
+                     f"{block['se']:.2g} |" if block else f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | "
+                     f"{iv['lo']:.4g} to {iv['hi']:.4g} | |")
     return lines
 
 

@@ -167,11 +167,28 @@ def replicate_thetas(pieces: Pieces, draws: np.ndarray, lam: float, shifts: np.n
                      chunk: int = 25) -> np.ndarray:
     """theta of each replicate (replicates x p). `shifts` (replicates x cells) moves each cell's target
     by -shift: the replicate's b* minus the fitted one, per trip."""
-    n_rep, n_cells = draws.shape[0], pieces.count.size
+    n_cells = pieces.count.size
+    mult = np.stack([np.bincount(row, minlength=n_cells) for row in draws]).astype(np.float64)
+    return weighted_thetas(pieces, mult, lam, shifts, chunk)
+
+
+def trip_multiplicities(cell_trip: np.ndarray, replicates: int, seed: int) -> np.ndarray:
+    """Cell multiplicities (replicates x cells) of a bootstrap that resamples whole trips with replacement
+    (the pairs cluster bootstrap): every cell of a trip drawn m times counts m times. Cells of trip -1
+    take no part (multiplicity 0)."""
+    trips = np.unique(cell_trip[cell_trip >= 0])
+    picks = np.random.default_rng(seed).integers(0, trips.size, size=(replicates, trips.size))
+    per_trip = np.stack([np.bincount(row, minlength=trips.size) for row in picks]).astype(np.float64)
+    mult = per_trip[:, np.searchsorted(trips, np.maximum(cell_trip, 0))]
+    mult[:, cell_trip < 0] = 0.0
+    return mult
+
+
+def weighted_thetas(pieces: Pieces, mult: np.ndarray, lam: float, shifts: np.ndarray | None = None,
+                    chunk: int = 25) -> np.ndarray:
+    """theta of each row of cell multiplicities `mult` (replicates x cells): eq. (41) on the cell sums."""
+    n_rep, n_cells = mult.shape
     p = pieces.rhs.shape[1]
-    mult = np.zeros((n_rep, n_cells))
-    for r in range(n_rep):
-        mult[r] = np.bincount(draws[r], minlength=n_cells)
     gram_flat = pieces.gram.reshape(n_cells, p * p)
     out = np.empty((n_rep, p))
     eye = lam * np.eye(p)

@@ -22,6 +22,10 @@ from phvehicle.training import bootstrap as bs
 from phvehicle.training.regressors import Regression
 
 LEVEL = 0.95
+# Resampling whole trips needs enough of them: with few clusters the pairs cluster bootstrap under-covers
+# (Cameron, Gelbach & Miller 2008, Rev. Econ. Stat. 90(3), simulations with 5-30 clusters); below this
+# many training trips no between-trip interval is given.
+MIN_TRIPS = 10
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,8 @@ class Stage1Uncertainty:
     seconds: float = 0.0
     excitation: dict[str, Any] = field(default_factory=dict)  # filled by the pipeline (identifiability)
     flags: dict[str, str] = field(default_factory=dict)  # name -> why it is not identified
+    # whole trips resampled: how much the estimate moves from trip to trip (empty below MIN_TRIPS trips)
+    between_trips: dict[str, Interval] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -172,9 +178,26 @@ def stage1_uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, infos:
     else:
         for i, t in enumerate(trips):
             out[f"b_star[{t.name}]"] = interval(t.b_star, b_reps[:, i], "m/s^2")
+    between, note = _between_trips(pieces, cells, est, spec, prep.scales, lam, replicates, seed)
     method = {"method": "circular block bootstrap over road distance, stratified by trip",
               "replicates": int(replicates), "block_m": float(block_m), "cell_m": float(cells.cell_m),
               "cells": cells.n, "trips": len(trips), "seed": int(seed), "level": LEVEL, "interval": "percentile",
               "weights": "robust stage-1 weights" if weights is not None else "none",
-              "stage2_residual": "no interval: a bounded correction, not a physical parameter"}
-    return Stage1Uncertainty(out, thetas, b_reps, method, time.perf_counter() - t0)
+              "stage2_residual": "no interval: a bounded correction, not a physical parameter",
+              "between_trips": note}
+    return Stage1Uncertainty(out, thetas, b_reps, method, time.perf_counter() - t0, between_trips=between)
+
+
+def _between_trips(pieces: bs.Pieces, cells: bs.Cells, est: dict, spec: ModelSpec, scales: dict[str, float],
+                   lam: float, replicates: int, seed: int) -> tuple[dict[str, Interval], str]:
+    """Intervals from resampling whole training trips (each b* and robust weight kept): the spread a
+    different set of trips of the same vehicle would give (payload, wind, tyres, routes), which the block
+    bootstrap within each trip does not see."""
+    windows = np.bincount(cells.trip, weights=pieces.count)
+    n = int(np.count_nonzero(windows > 0))  # a trip that only validates has cells but no training windows
+    if n < MIN_TRIPS:
+        return {}, f"not computed: {n} training trip(s), fewer than {MIN_TRIPS}"
+    mult = bs.trip_multiplicities(np.where(windows[cells.trip] > 0, cells.trip, -1), replicates, seed)
+    reps = quantities(bs.weighted_thetas(pieces, mult, lam), pieces.blocks, spec, scales)
+    out = {name: interval(est[name][0][0], x, unit, bound) for name, (x, unit, bound) in reps.items()}
+    return out, f"{n} training trips resampled with replacement, {replicates} replicates, seed {seed}"
