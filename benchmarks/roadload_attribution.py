@@ -9,7 +9,8 @@ those effects do to A and C. The effects keep their documented sizes; nothing is
 With `--kappa K` the accelerometer also senses K x g x the true grade (the sedan's logger removes gravity:
 K = 1 makes it a raw, specific-force sensor) and the fit decides the frame itself (`--acc-frame auto`); the
 rows then say whether the frame costs road-load accuracy (issue 10: A and C within 10 % with a
-specific-force accelerometer), and each prints the kappa estimate and decision.
+specific-force accelerometer), and each prints the kappa estimate and decision. `--true-altitude` gives the
+fit the simulator's true altitude instead of the GNSS one (`--columns alt=true_alt`): no grade-profile error.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ CASES: dict[str, tuple[str, ...]] = {
 }
 
 
-def stage1_road_load(folder: Path, replicates: int) -> tuple[dict, dict, str]:
+def stage1_road_load(folder: Path, replicates: int, true_altitude: bool = False) -> tuple[dict, dict, str]:
     """A and C of the fit's final stage 1 on a simulated folder, the truth, and the accelerometer frame used."""
     from phvehicle.datasets.io import load_drive
     from phvehicle.models.spec import load_spec
@@ -36,7 +37,7 @@ def stage1_road_load(folder: Path, replicates: int) -> tuple[dict, dict, str]:
     from phvehicle.training.config import TrainConfig
 
     cfg = TrainConfig(bootstrap_replicates=replicates)
-    s = pipeline._setup(load_drive(folder / "drive.csv"), load_spec(None), cfg)
+    s = pipeline._setup(load_drive(folder / "drive.csv", {"alt": "true_alt"} if true_altitude else None), load_spec(None), cfg)
     values, res = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
     u = pipeline._uncertainty(s.spec, s.prep, s.ends.train, cfg, s.template, values, res)
     f = s.prep.acc_frame
@@ -64,6 +65,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=50.0)
     ap.add_argument("--replicates", type=int, default=200)
     ap.add_argument("--kappa", type=float, default=0.0, help="the accelerometer's gravity sensitivity (sedan: 0)")
+    ap.add_argument("--true-altitude", action="store_true", help="fit on the true altitude (no GNSS error)")
     args = ap.parse_args()
     from phvehicle.datasets.simulator import simulate, write_simulation
 
@@ -74,7 +76,7 @@ def main() -> None:
             write_simulation(simulate(args.seed, args.minutes, args.scenario, off=off), folder)
             if args.kappa:
                 sense_gravity(folder, args.kappa)
-            iv, truth, frame = stage1_road_load(folder, args.replicates)
+            iv, truth, frame = stage1_road_load(folder, args.replicates, args.true_altitude)
             a, c = iv["road_load_A_N"], iv["road_load_C_N_per_mps2"]
             print(f"| {name} | {a.value:.0f} ({a.lo:.0f}-{a.hi:.0f}) | {c.value:.3f} ({c.lo:.3f}-{c.hi:.3f}) | {frame} |", flush=True)
     print(f"| truth | {truth['road_load_A_N']:.0f} | {truth['road_load_C_N_per_mps2']:.3f} | |")
