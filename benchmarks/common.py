@@ -175,3 +175,25 @@ def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     for r in rows:
         lines.append("| " + " | ".join(fmt(c) for c in r) + " |")
     return "\n".join(lines)
+
+
+def log_setup(doc: str) -> tuple[Any, Any, Any]:
+    """The command line `DATA --mass M [--columns MAP]` of the single-log experiments and `phvehicle fit`'s
+    step 1 on it (resolved spec, prepared drive, protocol windows): (args, setup, TrainConfig)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("data")
+    ap.add_argument("--mass", type=float, required=True)
+    ap.add_argument("--columns", default=None)
+    args = ap.parse_args()
+
+    from phvehicle.datasets.io import load_drive, parse_column_map
+    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+    from phvehicle.training import pipeline
+    from phvehicle.training.config import TrainConfig
+
+    cfg = TrainConfig()
+    drive = load_drive(args.data, parse_column_map(args.columns))
+    return args, pipeline._setup(drive, load_spec(DEFAULT_SPEC).with_mass(args.mass), cfg), cfg
+

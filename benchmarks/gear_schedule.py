@@ -12,7 +12,6 @@ training windows and prints the backbone's RMSE on the training and validation w
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import numpy as np
@@ -34,21 +33,13 @@ def per_tap_regressors(spec, w, scales):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data")
-    ap.add_argument("--mass", type=float, required=True)
-    ap.add_argument("--columns", default=None)
-    args = ap.parse_args()
+    from common import log_setup
 
-    from phvehicle.datasets.io import load_drive, parse_column_map
     from phvehicle.models import registry
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
     from phvehicle.training import pipeline
-    from phvehicle.training.config import TrainConfig
     from phvehicle.training.regressors import backbone_regressors
 
-    cfg = TrainConfig()
-    s = pipeline._setup(load_drive(args.data, parse_column_map(args.columns)), load_spec(DEFAULT_SPEC).with_mass(args.mass), cfg)
+    args, s, cfg = log_setup(__doc__)
     if len(s.spec.drive.gears) < 2:
         raise SystemExit(f"{args.data}: one gear, nothing to compare")
     newest = registry.kind("drive")

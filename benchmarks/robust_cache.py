@@ -7,24 +7,15 @@ solve of `phvehicle fit` on the fit windows, timed both ways in one process (doc
 
 from __future__ import annotations
 
-import argparse
 import time
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data")
-    ap.add_argument("--mass", type=float, required=True)
-    ap.add_argument("--columns", default=None)
-    args = ap.parse_args()
+    from common import log_setup
 
-    from phvehicle.datasets.io import load_drive, parse_column_map
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
     from phvehicle.training import pipeline, robust
-    from phvehicle.training.config import TrainConfig
 
-    cfg = TrainConfig()
-    s = pipeline._setup(load_drive(args.data, parse_column_map(args.columns)), load_spec(DEFAULT_SPEC).with_mass(args.mass), cfg)
+    _, s, cfg = log_setup(__doc__)
     for cache in (robust.CACHE_BYTES, robust.CACHE_MIN_BYTES):
         robust.CACHE_BYTES = cache
         t0 = time.perf_counter()
