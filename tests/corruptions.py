@@ -125,6 +125,12 @@ def _unit_mps(df: pd.DataFrame, column: str, factor: float) -> pd.DataFrame:
     return df.assign(**{column: df[column] * factor})
 
 
+def _stamped(df: pd.DataFrame) -> pd.DataFrame:
+    """The time column as ISO 8601 text stamps."""
+    when = pd.Timestamp("2023-08-15 14:32:01") + pd.to_timedelta(df["time"], unit="s")
+    return df.assign(time=when.dt.strftime("%Y-%m-%dT%H:%M:%S.%f"))
+
+
 def _jitter(df: pd.DataFrame) -> pd.DataFrame:
     return df.assign(time=df["time"] + np.random.default_rng(0).uniform(-5e-4, 5e-4, len(df)))
 
@@ -184,6 +190,11 @@ CASES: list[Case] = [
     Case("time in milliseconds", "time", lambda d: plain(d.assign(time=d.time * 1000)),
          Reject("time", None, "milliseconds")),
     Case("time jitter below 2 %", "time", lambda d: plain(_jitter(d)), Accept(same=True)),
+    Case("text stamps under a 'ms' header", "time",
+         lambda d: (with_header(_stamped(d), ["time (ms)", *CONTRACT[1:]]), ["--columns", "time=time (ms)"]),
+         Accept(note="the unit 'ms' in its name is not applied")),
+    Case("a unit stated on text stamps", "time", lambda d: plain(_stamped(d), ["--columns", "time=time:ms"]),
+         Reject("time", None, "holds text time stamps")),
     # gear
     Case("gear 0 (neutral) while driving", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", 0)), Accept()),
     Case("gear 7 (not in the model spec)", "gear", lambda d: plain(set_value(d, slice(3000, 3100), "gear", 7)),

@@ -179,6 +179,28 @@ def test_bad_stamp_is_exit_2_in_inspect(tmp_path: Path, capsys) -> None:
     assert f"{path}: column 'time': ISO 8601 time stamps with a UTC offset" in err and "line(s) 152" in err, err
 
 
+def test_a_time_unit_is_not_applied_to_text_stamps(tmp_path: Path, capsys) -> None:
+    """Stamps are read in seconds: 'Device Time (ms)' of a Torque-app-like log keeps its 20 Hz with a note and a
+    stamp line in the conversions; a unit stated with --columns on stamps is a one-line error (exit 2)."""
+    from phvehicle.cli import main
+
+    df = signals()
+    numeric = reference(tmp_path, df)
+    df["time"] = stamps("2023-08-15 14:32:01", df, "%d-%b-%Y %H:%M:%S.%f")
+    path = tmp_path / "torque_app.csv"
+    df.rename(columns={"time": "Device Time (ms)"}).to_csv(path, index=False)
+    drive = load_drive(path, parse_column_map("time=Device Time (ms)"))
+    pd.testing.assert_frame_equal(drive.frame, numeric, rtol=1e-6)
+    assert any("text time stamps, so the unit 'ms' in its name is not applied" in n for n in drive.notes)
+    (conv,) = [c for c in drive.conversions if c.column == "time"]
+    assert conv.describe() == "time <- 'Device Time (ms)' [text time stamps]: read as seconds from the first stamp"
+    out_dir = tmp_path / "run"
+    rc = main(["fit", str(path), "--columns", "time=Device Time (ms):ms", "--out", str(out_dir)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and not out_dir.exists(), err
+    assert "holds text time stamps" in err and "drop ':ms'" in err, err
+
+
 # --------------------------------------------------------------------------------------------------
 # 2. a units row under the header
 

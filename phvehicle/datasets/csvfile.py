@@ -356,9 +356,8 @@ def to_numeric(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, 
         if pd.api.types.is_numeric_dtype(col):
             values[canon] = col.to_numpy(dtype=np.float64)
             continue
-        text = col.astype("string").str.strip()
-        present = (text.notna() & ~text.str.lower().isin(NAN_TOKENS)).to_numpy(dtype=bool)
-        if canon == "time" and present.any() and _is_stamp(str(text[present].iloc[0])):
+        text, present = _text(col)
+        if canon == "time" and is_stamp_column(raw, pos):
             where = f"{src}: column {label(canon, header.names[pos])}"
             values[canon] = parse_stamps(text, present, where, header.skip + 1, [] if notes is None else notes)
             continue
@@ -399,6 +398,41 @@ def _gear_letters(text: pd.Series, where: str, notes: list[str] | None) -> pd.Se
         notes.append(f"{where}: gear letters {found} read as N, P -> 0 (neutral), R -> -1 (reverse, whose rows are "
                      f"dropped) in {int(letters.sum())} row(s)")
     return text.mask(letters, key.map(GEAR_LETTERS))
+
+
+def _text(col: pd.Series) -> tuple[pd.Series, np.ndarray]:
+    """A column as stripped text, and which of its rows hold a value (not a NaN token)."""
+    text = col.astype("string").str.strip()
+    return text, (text.notna() & ~text.str.lower().isin(NAN_TOKENS)).to_numpy(dtype=bool)
+
+
+def is_stamp_column(raw: pd.DataFrame, pos: int) -> bool:
+    """Whether file column `pos` holds text time stamps (its first value is one), not numbers."""
+    col = raw[f"c{pos}"]
+    if pd.api.types.is_numeric_dtype(col):
+        return False
+    text, present = _text(col)
+    return bool(present.any()) and _is_stamp(str(text[present].iloc[0]))
+
+
+def stamp_conversions(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, int],
+                      conversions: list[units.Conversion], notes: list[str]) -> list[units.Conversion]:
+    """A `time` column of text stamps is read in seconds (`clock.parse_stamps`), so no time unit applies to it:
+    one stated with --columns is refused, one written in the header is not applied (with a note)."""
+    if "time" not in selected or not is_stamp_column(raw, selected["time"]):
+        return conversions
+    where = f"{src}: column {label('time', header.names[selected['time']])}"
+    out = []
+    for conv in conversions:
+        if conv.column == "time":
+            if conv.source == "--columns":
+                raise DataError(f"{where} holds text time stamps, read as seconds from their dates and times; the unit "
+                                f"'{conv.unit}' stated with --columns applies to numbers only: drop ':{conv.unit}'")
+            if conv.unit and conv.unit != "s" and conv.source != "assumed":
+                notes.append(f"{where}: text time stamps, so the unit '{conv.unit}' in its name is not applied")
+            conv = units.Conversion("time", conv.file_column, "text time stamps", "s", 1.0, "stamps")
+        out.append(conv)
+    return out
 
 
 def _is_stamp(value: str) -> bool:

@@ -20,7 +20,7 @@ from .checks import Rows, check_units, check_values, drop_repeated, drop_reverse
 from .clock import check_time, regrid, spread_coarse_stamps
 from .columns import NONE, check_column_map, parse_column_map, select_columns
 from .compressed import DECOMPRESSION_ERRORS, compression, log_files
-from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, strip_trailing_blank, to_numeric
+from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, stamp_conversions, strip_trailing_blank, to_numeric
 from .fills import drop_fills
 from .multirate import fill_multirate
 from .schema import ABSENT_MEANING, ALT_WINDOW_COLUMNS, DT, GENERIC_COLUMNS, TRUTH_PREFIX, DataError, Drive, Trip
@@ -202,6 +202,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     raw = read_table(path, encoding, header, selected)
     notes: list[str] = list(header.notes)
     values = to_numeric(src, raw, header, selected, notes)
+    conversions = stamp_conversions(src, raw, header, selected, conversions, notes)
     values = strip_trailing_blank(values)
     for conv in conversions:
         if conv.factor != 1.0:

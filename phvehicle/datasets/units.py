@@ -70,9 +70,11 @@ class Conversion:
     unit: str  # the file's unit as written ("" when none was found)
     si_unit: str  # the unit after conversion ("" for command columns: passed through)
     factor: float
-    source: str  # "header", "--columns" or "assumed"
+    source: str  # "header", "--columns", "assumed" or "stamps" (text time stamps, read as seconds)
 
     def describe(self) -> str:
+        if self.source == "stamps":
+            return f"{self.column} <- '{self.file_column}' [text time stamps]: read as seconds from the first stamp"
         if self.si_unit and self.factor != 1.0:
             how = f"x {self.factor:.6g} -> {self.si_unit}"
         elif self.si_unit:
