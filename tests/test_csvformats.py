@@ -502,7 +502,7 @@ def test_bracketed_qualifiers_are_names_not_units(tmp_path: Path) -> None:
     ref = reference(tmp_path, df)
     np.testing.assert_allclose(drive.frame["vel"], ref["vel"], rtol=1e-6)
     conv = {c.column: c for c in drive.conversions}
-    assert conv["vel"].source == "assumed" and conv["vel"].factor == 1.0 and conv["time"].source == "assumed"
+    assert conv["vel"].source == "assumed" and conv["vel"].factor == 1.0 and conv["time"].source == "stamps"
     kmh = [cells([t, v * 3.6 + 60, q, int(g), a, x]) for t, v, q, g, a, x in zip(stamps, df.vel, df.trq, df.gear, df.alt, df.acc)]
     assert "km/h" in load_error(write_lines(tmp_path / "kmh.csv", [lines[0], *kmh]), cols)
     bad = write_lines(tmp_path / "furlong.csv", [lines[0].replace("(GPS)", "(furlong/h)"), *lines[1:]])
