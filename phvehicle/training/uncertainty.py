@@ -141,7 +141,8 @@ def stage1_uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, infos:
     Trips are strata: each replicate resamples blocks within every trip. Each trip's b* is re-estimated
     on its replicate cells (eq. 35) and the shift carried into its target, so the interval of A (which
     absorbs any offset) includes the bias's uncertainty. `weights` are per-window weights of a
-    reweighted (robust) stage 1, kept fixed across replicates.
+    reweighted (robust) stage 1, kept fixed across replicates. With MIN_TRIPS or more training trips, the
+    same cell sums also give intervals between trips (`_between_trips`).
     """
     import time
 
