@@ -214,6 +214,10 @@ CASES: list[Case] = [
     Case("speed in km/h (max 79)", "speed", lambda d: plain(_unit_mps(d, "vel", 3.6)), Reject("vel", None, "km/h")),
     Case("speed in mph", "speed", lambda d: plain(_unit_mps(d, "vel", 2.23694)), Reject("vel", None, "mph")),
     Case("acceleration in g", "speed", lambda d: plain(_unit_mps(d, "acc", 1 / 9.81)), Reject("acc", None, "in g")),
+    Case("acceleration sign reversed", "speed", lambda d: plain(_unit_mps(d, "acc", -1.0)),
+         Reject("acc", None, "points backwards")),
+    Case("acceleration sign reversed, negated with --columns acc=-acc", "speed",
+         lambda d: plain(_unit_mps(d, "acc", -1.0), ["--columns", "acc=-acc"]), Accept(same=True)),
     # constant signals
     Case("constant signals (10 m/s, one gear)", "constant", lambda d: plain(_constant(d)), Accept(),
          Reject("vel", None, "constant signals"), Accept()),

@@ -104,6 +104,29 @@ def test_unit_without_brackets_name_matches_and_stated_unit(tmp_path: Path) -> N
     assert [c.source for c in other.conversions if c.column in ("time", "vel")] == ["--columns", "--columns"]
 
 
+def test_an_acc_that_points_backwards_is_refused_and_negated_on_request(tmp_path: Path) -> None:
+    """acc = -dv/dt (a sensor mounted reversed): a one-line error with the way out; `acc=-AccX` loads the clean
+    drive exactly and says so; a column named '-x' is matched as it is; time and gear cannot be negated."""
+    df = drive_frame()
+    path = tmp_path / "reversed.csv"
+    df.assign(acc=-df.acc).rename(columns={"acc": "AccX"}).to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        load_drive(path, parse_column_map("acc=AccX"))
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(f"{path}: column 'acc'") and "correlation -1.00" in message
+    assert "acc points backwards" in message and "--columns acc=-<file column>" in message
+    drive = load_drive(path, parse_column_map("acc=-AccX"))
+    np.testing.assert_allclose(drive.column("acc"), df.acc, rtol=1e-12, atol=1e-15)
+    (conv,) = [c for c in drive.conversions if c.column == "acc"]
+    assert conv.negated and conv.factor == -1.0 and "negated (--columns)" in conv.describe()
+    literal = tmp_path / "literal.csv"
+    df.rename(columns={"acc": "-AccX"}).to_csv(literal, index=False)
+    np.testing.assert_allclose(load_drive(literal, parse_column_map("acc=-AccX")).column("acc"), df.acc, rtol=1e-12)
+    for entry in ("gear=-gear", "time=-time"):
+        with pytest.raises(DataError, match="cannot be negated"):
+            load_drive(path, parse_column_map(f"acc=-AccX,{entry}"))
+
+
 @pytest.mark.parametrize("unit, factor", [("s", 1.0), ("ms", 1e-3), ("us", 1e-6), ("µs", 1e-6)])
 def test_time_units_and_epoch(tmp_path: Path, unit: str, factor: float) -> None:
     df = drive_frame(rate=25.0)

@@ -296,12 +296,18 @@ def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) 
     if not (sxx > 0.0 and syy > 0.0):
         return
     slope, corr = float(x @ y) / sxx, float(x @ y) / np.sqrt(sxx * syy)
+    used = np.zeros(v.size, dtype=bool)
+    used[k[ok]] = True
+    if corr <= -UNIT_MIN_CORRELATION:  # the speed falls where acc says it rises
+        raise DataError(
+            f"{rows.source}: column 'acc': the speed changes {slope:.3g} x as fast as the integral of 'acc' (correlation "
+            f"{corr:.2f}, one-second windows of motion in {rows.lines(used)}): acc points backwards (an axis mounted "
+            f"reversed, or deceleration logged as positive); negate it with --columns acc=-<file column>"
+        )
     if corr < UNIT_MIN_CORRELATION:
         return
     for lo, hi, column, diagnosis in UNIT_BANDS:
         if lo <= slope <= hi:
-            used = np.zeros(v.size, dtype=bool)
-            used[k[ok]] = True
             raise DataError(
                 f"{rows.source}: column '{column}': the speed changes {slope:.3g} x as fast as the integral of "
                 f"'acc' (correlation {corr:.2f}, one-second windows of motion in {rows.lines(used)}); "

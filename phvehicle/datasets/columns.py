@@ -8,11 +8,14 @@ column in a header and reads its unit (stated, written in the header, or SI assu
 from __future__ import annotations
 
 import unicodedata
+from dataclasses import replace
 
 from . import units
 from .schema import ALT_WINDOW_COLUMNS, GENERIC_COLUMNS, TRUTH_COLUMNS, TRUTH_PREFIX, DataError
 
 NONE = "none"  # the value of a `--columns` entry that declares a contract column absent
+# `--columns acc=-ax`: the file column negated (an axis mounted backwards, deceleration logged as positive)
+NEGATABLE = ("vel", "trq", "brk", "alt", "acc", "rpm")
 CANONICAL_COLUMNS: tuple[str, ...] = (*GENERIC_COLUMNS, *ALT_WINDOW_COLUMNS)
 _SHOWN_COLUMNS = 30
 
@@ -96,10 +99,18 @@ def select_columns(src: str, names: list[str], colmap: dict[str, str]
 
     selected: dict[str, int] = {}
     stated: dict[str, str | None] = {}
+    negated: set[str] = set()
     for canon, value in colmap.items():  # mapped columns first: they claim their file columns
         if value == NONE:
             continue
         hits, unit = match(value), None
+        if not hits and value.startswith("-"):  # '-ax' is the column 'ax' negated (unless a column is named '-ax')
+            if canon not in NEGATABLE:
+                raise DataError(f"--columns '{canon}={value}': '{canon}' cannot be negated (a leading '-' negates "
+                                f"{', '.join(NEGATABLE)})")
+            value = value[1:].strip()
+            negated.add(canon)
+            hits = match(value)
         if not hits:  # 'Speed:kmh' is the column 'Speed' in km/h (unless a column is named 'Speed:kmh')
             name, unit = units.split_stated_unit(value)
             hits = match(name) if unit is not None else []
@@ -129,13 +140,20 @@ def select_columns(src: str, names: list[str], colmap: dict[str, str]
     drop = ("alt",) if fmt == "benchmark" else ALT_WINDOW_COLUMNS
     selected = {k: v for k, v in selected.items() if k not in drop}
     _require(src, fmt, selected, colmap, names)
-    conversions = [_conversion(src, c, names[i], stated.get(c)) for c, i in selected.items()
+    conversions = [_conversion(src, c, names[i], stated.get(c), c in negated) for c, i in selected.items()
                    if c in GENERIC_COLUMNS and c != "gear"]
     return fmt, selected, conversions
 
 
-def _conversion(src: str, column: str, file_column: str, stated: str | None) -> units.Conversion:
-    """The unit of one selected column: stated in --columns, else written in the header, else SI assumed."""
+def _conversion(src: str, column: str, file_column: str, stated: str | None, negated: bool = False) -> units.Conversion:
+    """The unit of one selected column: stated in --columns, else written in the header, else SI assumed;
+    `negated` (--columns '<column>=-<file column>') multiplies the factor by -1."""
+    conv = _unit_conversion(src, column, file_column, stated)
+    return replace(conv, factor=-conv.factor, negated=True) if negated else conv
+
+
+def _unit_conversion(src: str, column: str, file_column: str, stated: str | None) -> units.Conversion:
+    """The column's unit and its factor to SI."""
     name = trim_name(file_column)
     header = units.split_header_unit(name)[1]
     where = f"{src}: column {label(column, file_column)}"

@@ -71,6 +71,7 @@ class Conversion:
     si_unit: str  # the unit after conversion ("" for command columns: passed through)
     factor: float
     source: str  # "header", "--columns", "assumed" or "stamps" (text time stamps, read as seconds)
+    negated: bool = False  # --columns '<column>=-<file column>': the factor carries the sign
 
     def describe(self) -> str:
         if self.source == "stamps":
@@ -81,6 +82,8 @@ class Conversion:
             how = "already SI"
         else:
             how = "passed through (a command: the model normalises it)"
+        if self.negated:
+            how = ("negated (--columns), " + how) if self.si_unit else "negated (--columns), otherwise passed through (a command)"
         unit = self.unit or "no unit"
         return f"{self.column} <- '{self.file_column}' [{unit}, {self.source}]: {how}"
 
