@@ -607,6 +607,19 @@ def test_negative_brake(tmp_path: Path) -> None:
     df = generic()
     df.loc[150, "brk"] = -1.0
     expect_error(write(tmp_path, df), "brk", 150, r"negative brake command", r"min -1")
+    assert "never positive" not in expect_error(write(tmp_path, df), "brk", 150)
+
+
+def test_brake_logged_negative_is_refused_with_the_way_out(tmp_path: Path) -> None:
+    """A brake that is never positive (braking logged as negative pressure): the error says how to negate it,
+    and brk=-brk loads the clean drive."""
+    df = generic()
+    assert df["brk"].max() > 0
+    path = write(tmp_path, df.assign(brk=-df["brk"]))
+    first = int(np.flatnonzero(df["brk"].to_numpy() > 0)[0])
+    expect_error(path, "brk", first, r"it is never positive", r"--columns brk=-<file column>")
+    drive = load_drive(path, parse_column_map("brk=-brk"))
+    np.testing.assert_array_equal(drive.column("brk"), load_drive(GENERIC).column("brk"))
 
 
 def test_brake_rounding_noise_is_clipped(tmp_path: Path) -> None:

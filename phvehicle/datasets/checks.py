@@ -241,15 +241,17 @@ def _check_brake(values: dict[str, np.ndarray], rows: Rows, notes: list[str]) ->
     """A released brake reads 0 up to the sensor's zero error: small negative values are that noise and are
     clipped to 0 (noted beyond float rounding); below -BRAKE_ZERO_NOISE x the largest brake value they are refused."""
     brk = values["brk"]
-    top = float(brk.max()) if brk.size else 0.0
+    top = float(brk.max()) + 0.0 if brk.size else 0.0  # + 0.0: no "-0" in messages
     rounding = max(1e-6 * float(np.abs(brk).max()), 1e-9)
     tol = max(BRAKE_ZERO_NOISE * top, rounding)
     negative = brk < -tol
     if negative.any():
+        sign = ("; it is never positive: if the logger writes braking as negative, negate it with "
+                "--columns brk=-<file column>") if top <= rounding else ""
         raise DataError(
             f"{rows.source}: column 'brk': negative brake command in {rows.lines(negative)}, "
             f"min {brk.min():.4g}, beyond the zero noise band -{tol:.4g} ({BRAKE_ZERO_NOISE:.0%} of the largest "
-            f"value {top:.4g}); the brake signal must be >= 0"
+            f"value {top:.4g}); the brake signal must be >= 0{sign}"
         )
     noise = brk < -rounding
     if noise.any():
