@@ -157,3 +157,27 @@ def test_ill_conditioned_stage1_is_reported_and_ridge_bounds_it():
                            stage1_final=res, config=SimpleNamespace(lambda_fir=3e-5))
     (warning,) = fit_result_warnings(fake)
     assert f"condition number {res.cond:.3g}" in warning and f"bounds it to {res.cond_ridge:.3g}" in warning
+
+
+def test_an_inverted_drive_command_is_warned_about():
+    """Negative drive gains in every gear with training windows (beyond their intervals) mean the command's
+    sign is inverted: a warning naming the way out; a gear without windows, a positive gain, an interval that
+    reaches 0 or a pedal map give none."""
+    from types import SimpleNamespace
+
+    from phvehicle.training.checks import inverted_command
+    from phvehicle.training.uncertainty import Interval
+
+    drive = SimpleNamespace(enabled=True, pedal_map=False, gears=(1, 2), input="trq")
+    values = {"wd_g1": np.full(25, -0.01), "wd_g2": np.full(25, 0.02)}
+
+    def result(windows, uncertainty=None, **kw):
+        return SimpleNamespace(spec=SimpleNamespace(drive=SimpleNamespace(**{**vars(drive), **kw})),
+                               gear_windows=windows, uncertainty=uncertainty, values=values)
+
+    (warning,) = inverted_command(result({1: 800, 2: 0}))
+    assert "gear 1: -0.25" in warning and "--columns trq=-<file column>" in warning and "gear 2" not in warning
+    assert inverted_command(result({1: 800, 2: 300})) == []  # gear 2's gain is positive
+    assert inverted_command(result({1: 800, 2: 0}, pedal_map=True)) == []
+    wide = SimpleNamespace(intervals={"drive_gain_g1": Interval(-0.25, 0.2, -0.6, 0.05, "m/s^2")})
+    assert inverted_command(result({1: 800, 2: 0}, wide)) == []  # 0 is inside its interval

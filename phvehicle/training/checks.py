@@ -79,7 +79,29 @@ def fit_result_warnings(result: Any) -> list[str]:
                    "directions to 0, so those parameters come from the ridge, not from the data "
                    "(metrics.json stage1.condition_number, condition_number_with_ridge)")
     out.extend(robust_warnings(s1))
+    out.extend(inverted_command(result))
     return out
+
+
+def inverted_command(result: Any) -> list[str]:
+    """A drive gain (kernel sum of eq. 29) below zero in every gear that has training windows, beyond its 95 %
+    interval where there is one: more command decelerates the car, so the command's sign is inverted. Not for a
+    pedal map, whose kernel below the first knot may legitimately be near zero."""
+    spec = result.spec
+    if not spec.drive.enabled or spec.drive.pedal_map:
+        return []
+    gears = [g for g in spec.drive.gears if not result.gear_windows or result.gear_windows.get(g, 0) > 0]
+    intervals = result.uncertainty.intervals if result.uncertainty is not None else {}
+    upper = {}
+    for g in gears:
+        iv = intervals.get(f"drive_gain_g{g}")
+        upper[g] = iv.hi if iv is not None else float(np.sum(result.values[f"wd_g{g}"]))
+    if not upper or max(upper.values()) >= 0.0:
+        return []
+    shown = ", ".join(f"gear {g}: {v:.3g}" for g, v in upper.items())
+    return [f"the drive gain is negative in every gear (upper end of its 95 % interval, m/s^2 per unit normalised "
+            f"command: {shown}): more command decelerates the car, so the command's sign looks inverted; negate it "
+            f"with --columns {spec.drive.input}=-<file column> (docs/data.md, Column mapping)"]
 
 
 # A robust stage 1 that rejects more than this share of the windows is not removing outliers any more
