@@ -153,7 +153,7 @@ def test_ill_conditioned_stage1_is_reported_and_ridge_bounds_it():
 
     fake = SimpleNamespace(prep=SimpleNamespace(splits=SimpleNamespace(train=np.ones(3, bool)), grade=None,
                                                 drive=SimpleNamespace(has_alt_window=False)),
-                           spec=SimpleNamespace(grade=SimpleNamespace(enabled=False)),
+                           spec=SimpleNamespace(grade=SimpleNamespace(enabled=False), drive=SimpleNamespace(enabled=False)),
                            stage1_final=res, config=SimpleNamespace(lambda_fir=3e-5))
     (warning,) = fit_result_warnings(fake)
     assert f"condition number {res.cond:.3g}" in warning and f"bounds it to {res.cond_ridge:.3g}" in warning
