@@ -318,3 +318,19 @@ def test_trip_rows_follow_the_rows_the_preprocessing_drops(fleet_dir, tmp_path):
     again = run_vehicle(replace(job, force=True))  # --force refits a complete vehicle of the same inputs
     assert "task_seconds" in again["row"]
     assert (tmp_path / "out" / "vehicles" / "car_a" / "metrics.json").stat().st_mtime_ns != before
+
+
+def test_between_trip_intervals_reach_the_fleet_row():
+    """A vehicle's between-trip intervals (10+ training trips) become <name>_between_* columns beside the block
+    bootstrap's; a vehicle without them gets none."""
+    from phvehicle.fleet.rows import _uncertainties
+
+    iv = {"value": 0.3, "se": 0.01, "lo": 0.28, "hi": 0.32, "unit": "N/(m/s)^2", "bound": 0.0}
+    wide = {**iv, "se": 0.02, "lo": 0.26, "hi": 0.34}
+    metrics = {"parameters": {}, "uncertainty": {"intervals": {"road_load_C_N_per_mps2": iv},
+                                                 "between_trips": {"road_load_C_N_per_mps2": wide}}}
+    out = _uncertainties(metrics)
+    assert (out["road_load_C_N_per_mps2_hi"], out["road_load_C_N_per_mps2_between_hi"]) == (0.32, 0.34)
+    assert out["road_load_C_N_per_mps2_between_se"] == 0.02
+    metrics["uncertainty"]["between_trips"] = {}
+    assert not any("between" in k for k in _uncertainties(metrics))

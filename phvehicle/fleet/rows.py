@@ -47,13 +47,17 @@ def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any])
 
 def _uncertainties(metrics: dict[str, Any]) -> dict[str, Any]:
     """`<name>_se`, `<name>_lo`, `<name>_hi` of every 95 % interval of metrics.json's "uncertainty"
-    block (docs/uncertainty.md) and the names flagged "not identified"; nothing where the run has none."""
+    block (docs/uncertainty.md), `<name>_between_*` of its between-trip intervals, and the names flagged
+    "not identified"; nothing where the run has none."""
     block = metrics.get("uncertainty") or {}
     out: dict[str, Any] = {}
     for name, iv in (block.get("intervals") or {}).items():
         if name.startswith("b_star["):  # per trip: in trips.csv
             continue
         out.update({f"{name}_se": iv.get("se"), f"{name}_lo": iv.get("lo"), f"{name}_hi": iv.get("hi")})
+    for name, iv in (block.get("between_trips") or {}).items():  # 10 or more training trips: whole trips resampled
+        out.update({f"{name}_between_se": iv.get("se"), f"{name}_between_lo": iv.get("lo"),
+                    f"{name}_between_hi": iv.get("hi")})
     flagged = set(block.get("not_identified") or {})
     if metrics["parameters"].get("road_load_A_identified") is False:  # the command-offset confound
         flagged.add("road_load_A_N")
