@@ -37,6 +37,8 @@ UNIT_BANDS = (  # slope band -> column, diagnosis (a slope near 1 is consistent)
     (7.5, 12.5, "acc", "acc looks like it is in g; state the unit with --columns acc=<file column>:g"),
     (0.2, 0.75, "time", "the time column runs too fast for vel and acc: check its unit or clock (or is acc in ft/s^2?)"),
 )
+REVERSED_ACC = ("acc points backwards (an axis mounted reversed, or deceleration logged as positive); negate it with "
+                "--columns acc=-<file column>")
 GEAR_INTEGER_TOL = 1e-6
 # A released brake's pressure transducer reads 0 within its zero error. Pressure instruments are specified
 # by accuracy class in % of span (EN 837-1: 0.1-4; 1-2.5 for the common industrial and vehicle sensors),
@@ -275,7 +277,8 @@ def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) 
 
     Over one-second windows of motion the speed change must match the mean acceleration: a slope of
     dv/dt against acc near 3.6 means vel is in km/h, near 9.81 that acc is in g (a correlation above
-    0.9 is required, so noisy or unrelated signals are left alone). Without acc there is nothing to compare.
+    0.9 is required, so noisy or unrelated signals are left alone); a correlation of -0.9 or below means acc
+    points backwards. Without acc there is nothing to compare.
     """
     if "acc" not in values:
         return
@@ -298,20 +301,17 @@ def check_units(values: dict[str, np.ndarray], segment: np.ndarray, rows: Rows) 
     if not (sxx > 0.0 and syy > 0.0):
         return
     slope, corr = float(x @ y) / sxx, float(x @ y) / np.sqrt(sxx * syy)
+    if corr <= -UNIT_MIN_CORRELATION:  # the speed falls where acc says it rises
+        column, diagnosis = "acc", REVERSED_ACC
+    elif corr >= UNIT_MIN_CORRELATION:
+        column, diagnosis = next(((c, d) for lo, hi, c, d in UNIT_BANDS if lo <= slope <= hi), (None, None))
+    else:
+        return
+    if diagnosis is None:
+        return
     used = np.zeros(v.size, dtype=bool)
     used[k[ok]] = True
-    if corr <= -UNIT_MIN_CORRELATION:  # the speed falls where acc says it rises
-        raise DataError(
-            f"{rows.source}: column 'acc': the speed changes {slope:.3g} x as fast as the integral of 'acc' (correlation "
-            f"{corr:.2f}, one-second windows of motion in {rows.lines(used)}): acc points backwards (an axis mounted "
-            f"reversed, or deceleration logged as positive); negate it with --columns acc=-<file column>"
-        )
-    if corr < UNIT_MIN_CORRELATION:
-        return
-    for lo, hi, column, diagnosis in UNIT_BANDS:
-        if lo <= slope <= hi:
-            raise DataError(
-                f"{rows.source}: column '{column}': the speed changes {slope:.3g} x as fast as the integral of "
-                f"'acc' (correlation {corr:.2f}, one-second windows of motion in {rows.lines(used)}); "
-                f"{diagnosis}"
-            )
+    raise DataError(
+        f"{rows.source}: column '{column}': the speed changes {slope:.3g} x as fast as the integral of "
+        f"'acc' (correlation {corr:.2f}, one-second windows of motion in {rows.lines(used)}); {diagnosis}"
+    )

@@ -411,8 +411,11 @@ def is_stamp_column(raw: pd.DataFrame, pos: int) -> bool:
     col = raw[f"c{pos}"]
     if pd.api.types.is_numeric_dtype(col):
         return False
-    text, present = _text(col)
-    return bool(present.any()) and _is_stamp(str(text[present].iloc[0]))
+    for value in col:  # the first value, not the whole column: this runs on every load
+        text = "" if pd.isna(value) else str(value).strip()
+        if text and text.lower() not in NAN_TOKENS:
+            return _is_stamp(text)
+    return False
 
 
 def stamp_conversions(src: str, raw: pd.DataFrame, header: Header, selected: dict[str, int],

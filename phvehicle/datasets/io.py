@@ -176,19 +176,19 @@ def _read_truth(folder: Path) -> dict[str, Any] | None:
 
 def _load_file(path: Path, opts: _Options) -> _Piece:
     """Read one CSV, trying UTF-8 (BOM allowed) first and Latin-1 as the fallback."""
+    kind = compression(path)
     for encoding in ENCODINGS:
         try:
             piece = _load_encoded(path, encoding, opts)
         except UnicodeDecodeError:
             continue
         except DECOMPRESSION_ERRORS as exc:
-            kind = compression(path)
             if kind is None:
                 raise
             raise DataError(f"{path}: damaged {kind} file ({exc})") from exc
         if encoding != ENCODINGS[0]:
             piece.notes.append(f"{path}: not valid UTF-8, decoded as Latin-1")
-        if (kind := compression(path)) is not None:
+        if kind is not None:
             piece.notes.append(f"{path}: {kind}-compressed, read as the CSV it holds")
         return piece
     raise AssertionError("unreachable: latin-1 decodes every byte")  # pragma: no cover

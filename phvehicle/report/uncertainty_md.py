@@ -61,9 +61,8 @@ def between_trips_lines(u: Mapping[str, Any]) -> list[str]:
              "| quantity | value | SE between trips | 95 % interval between trips | SE in blocks |", "|---|---|---|---|---|"]
     for key, iv in sorted(between.items(), key=lambda kv: not kv[0].startswith("road_load")):
         block = (u.get("intervals") or {}).get(key)
-        lines.append(f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | {iv['lo']:.4g} to {iv['hi']:.4g} | "
-                     f"{block['se']:.2g} |" if block else f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | "
-                     f"{iv['lo']:.4g} to {iv['hi']:.4g} | |")
+        block_se = f"{block['se']:.2g}" if block else ""
+        lines.append(f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | {iv['lo']:.4g} to {iv['hi']:.4g} | {block_se} |")
     return lines
 
 

@@ -173,7 +173,7 @@ def stage1_uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, infos:
         point[sl] = np.ravel(values[name])
     reps = quantities(thetas, pieces.blocks, spec, prep.scales)
     est = quantities(point, pieces.blocks, spec, prep.scales)
-    out = {name: interval(est[name][0][0], x, unit, bound) for name, (x, unit, bound) in reps.items()}
+    out = _intervals(est, reps)
     if len(trips) == 1:
         out["b_star"] = interval(trips[0].b_star, b_reps[:, 0], "m/s^2")
     else:
@@ -200,5 +200,9 @@ def _between_trips(pieces: bs.Pieces, cells: bs.Cells, est: dict, spec: ModelSpe
         return {}, f"not computed: {n} training trip(s), fewer than {MIN_TRIPS}"
     mult = bs.trip_multiplicities(np.where(windows[cells.trip] > 0, cells.trip, -1), replicates, seed)
     reps = quantities(bs.weighted_thetas(pieces, mult, lam), pieces.blocks, spec, scales)
-    out = {name: interval(est[name][0][0], x, unit, bound) for name, (x, unit, bound) in reps.items()}
-    return out, f"{n} training trips resampled with replacement, {replicates} replicates, seed {seed}"
+    return _intervals(est, reps), f"{n} training trips resampled with replacement, {replicates} replicates, seed {seed}"
+
+
+def _intervals(est: dict, reps: dict) -> dict[str, Interval]:
+    """Each quantity's interval: its point estimate (`est`, from `quantities`) and its replicates (`reps`)."""
+    return {name: interval(est[name][0][0], x, unit, bound) for name, (x, unit, bound) in reps.items()}
