@@ -80,3 +80,24 @@ def test_harness_smoke(tmp_path):
     # float32 rounding: a few ulp (4.8e-7 each) of outputs that reach 2-4 m/s^2 on the simulated drive
     assert parity["fused_f32_vs_nnodely_f32 (all outputs)"] <= 4e-6
     assert Path(results["stages"]["runs"][0]["argv"][3]).joinpath("metrics.json").exists()
+
+
+def test_trait_scenarios_static_mass_is_a_counterfactual_that_restores_the_physics():
+    """benchmarks/trait_scenarios.py: --static-mass simulates M_eff(G) = M (no rotating inertia) and leaves the
+    simulator's physics as it was; the summary counts a drive only when both A and C are within 10 %."""
+    from trait_scenarios import static_mass, summary
+
+    from phvehicle.datasets.simulator import simulate
+
+    physical = simulate(7, 1.0).truth
+    with static_mass():
+        static = simulate(7, 1.0).truth
+    again = simulate(7, 1.0).truth
+    assert set(static["effective_mass_per_gear"].values()) == {static["mass_kg"]}
+    assert min(physical["effective_mass_per_gear"].values()) > 1.02 * physical["mass_kg"]  # wheels alone: J_w / r^2
+    assert physical["effective_mass_per_gear"]["1"] > 1.15 * physical["mass_kg"]  # first gear: + J_e i_1^2 / r^2
+    assert again["effective_mass_per_gear"] == physical["effective_mass_per_gear"]
+    rows = [{"scenario": "sedan", "background": "none", "trait": "logged", "A_err": a, "C_err": c}
+            for a, c in ((-9.0, 2.0), (-11.0, 1.0), (3.0, -10.5), (10.0, -10.0))]
+    line = summary(rows)[2]
+    assert line.endswith("| 2 of 4 |") and "-1.8 % (-11 to +10)" in line

@@ -1,0 +1,143 @@
+"""Issue 10's road-load traits, one at a time, over several simulated drives: A and C of the fit's stage 1
+against the truth with the brake logged or not and with a compensated or a specific-force accelerometer.
+
+Each trait is measured on two backgrounds of the fair simulator (docs/simulator.md), with the effects at
+their documented sizes and nothing tuned:
+- `none`: every named effect off (`simulate(off=EFFECTS)`: the nominal mass is the true one, no accessory
+  load, no GNSS altitude error, white sensor noise only). What is left is the trait itself, so the row
+  says what the trait costs the identification;
+- `all`: every effect on, as the fair benchmark has it: the trait among every other unobservable disturbance.
+
+Traits of the sedan: `logged` (the reference: the brake pressure is a channel, the logger removes gravity),
+`unlogged brake` (`--columns brk=none`), `specific force` (the accelerometer senses g x the true grade,
+`--acc-frame auto` decides the frame; roadload_attribution.sense_gravity), and both. The ev's logger has
+both itself (EV_TRAIT). `--static-mass` attributes what remains to the rotating inertia (static_mass).
+
+    PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/trait_scenarios.py --seeds 3 5 7 11 --minutes 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import statistics
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+TRAITS: dict[str, tuple[bool, float]] = {  # sedan: name -> (brake unlogged, gravity sensitivity added)
+    "logged": (False, 0.0),
+    "unlogged brake": (True, 0.0),
+    "specific force": (False, 1.0),
+    "unlogged brake + specific force": (True, 1.0),
+}
+# The ev's logger has both traits itself (no brake channel, a specific-force accelerometer; docs/simulator.md),
+# so its one row is the file as written, read with the i3 mapping of docs/data.md.
+EV_TRAIT = "unlogged brake + specific force (its logger)"
+EV_COLUMNS = {"time": "Time [s]", "vel": "Velocity [km/h]", "trq": "Motor Torque [Nm]", "alt": "Elevation [m]",
+              "acc": "Longitudinal Acceleration [m/s^2]", "brk": "none", "gear": "none"}
+
+
+@contextlib.contextmanager
+def static_mass() -> Iterator[None]:
+    """The counterfactual of `--static-mass`: the simulator's rotating inertia left out of the equation of
+    motion, M_eff(G) = M (parameters.Car.effective_mass), so the simulated car obeys eq. (18)'s static mass.
+    Not a scenario: it attributes the bias of the `none` background to the mass factor."""
+    from phvehicle.datasets.simulator.parameters import Car
+
+    physical = Car.effective_mass
+    Car.effective_mass = lambda self: [self.mass_kg] * (len(self.gear_ratios) + 1)  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        Car.effective_mass = physical  # type: ignore[method-assign]
+
+
+def road_load(folder: Path, columns: dict[str, str] | None, solver: str = "tukey") -> tuple[float, float, str]:
+    """A [N] and C [N/(m/s)^2] of the fit's final stage 1 (default protocol) and the frame it decided."""
+    from phvehicle.datasets.io import load_drive
+    from phvehicle.report.evaluation import road_load_coefficients
+    from phvehicle.models.spec import load_spec
+    from phvehicle.training import pipeline
+    from phvehicle.training.config import TrainConfig
+
+    cfg = TrainConfig(bootstrap_replicates=0, stage1=solver)
+    drive = load_drive(folder / "drive.csv", columns)
+    s = pipeline._setup(drive, load_spec(None), cfg)
+    values, _ = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
+    A, C = road_load_coefficients(values, s.prep.scales, s.spec.mass)
+    f = s.prep.acc_frame
+    return A, C, f"{f.decision} ({f.kappa_hat:.2f})"
+
+
+def measure(scenario: str, seed: int, minutes: float, background: str, solver: str = "tukey",
+            static: bool = False) -> list[dict]:
+    """Every trait on one simulated drive; one row per trait with the errors against the truth."""
+    from benchmarks.roadload_attribution import sense_gravity
+    from phvehicle.datasets.simulator import EFFECTS, simulate, write_simulation
+
+    with static_mass() if static else contextlib.nullcontext():
+        sim = simulate(seed, minutes, scenario, off=EFFECTS if background == "none" else ())
+    traits = {EV_TRAIT: (EV_COLUMNS, 0.0)} if scenario == "ev" else \
+        {t: ({"brk": "none"} if unlogged else None, kappa) for t, (unlogged, kappa) in TRAITS.items()}
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for trait, (columns, kappa) in traits.items():
+            folder = Path(tmp) / str(len(rows))
+            write_simulation(sim, folder)
+            if kappa:
+                sense_gravity(folder, kappa)
+            truth = json.loads((folder / "truth.json").read_text())
+            A, C, frame = road_load(folder, columns, solver)
+            A0, C0 = truth["road_load_A_N"], truth["road_load_C_N_per_mps2"]
+            rows.append({"scenario": scenario, "seed": seed, "background": background, "trait": trait,
+                         "A": A, "C": C, "A_true": A0, "C_true": C0, "A_err": 100 * (A / A0 - 1),
+                         "C_err": 100 * (C / C0 - 1), "frame": frame})
+    return rows
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """Per scenario, background and trait: the mean error over the seeds, its range, and how many seeds
+    have both A and C within 10 % of the truth (issue 10's target)."""
+    out = ["| scenario | background | trait | A error: mean (range) | C error: mean (range) | A and C within 10 % |",
+           "|---|---|---|---|---|---|"]
+    keys = dict.fromkeys((r["scenario"], r["background"], r["trait"]) for r in rows)
+    for key in keys:
+        rs = [r for r in rows if (r["scenario"], r["background"], r["trait"]) == key]
+        a, c = [r["A_err"] for r in rs], [r["C_err"] for r in rs]
+        hits = sum(abs(x) <= 10 and abs(y) <= 10 for x, y in zip(a, c))
+        out.append(f"| {key[0]} | {key[1]} | {key[2]} | {statistics.mean(a):+.1f} % ({min(a):+.0f} to {max(a):+.0f}) "
+                   f"| {statistics.mean(c):+.1f} % ({min(c):+.0f} to {max(c):+.0f}) | {hits} of {len(rs)} |")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", nargs="+", default=["sedan", "ev"], choices=["sedan", "ev"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[3, 5, 7, 11])
+    ap.add_argument("--minutes", type=float, default=50.0)
+    ap.add_argument("--backgrounds", nargs="+", default=["none", "all"], choices=["none", "all"])
+    ap.add_argument("--stage1", default="tukey", help="stage 1's solver (TrainConfig.stage1; default: the fit's)")
+    ap.add_argument("--static-mass", action="store_true",
+                    help="simulate without rotating inertia, M_eff(G) = M (a counterfactual; see static_mass)")
+    ap.add_argument("--json", type=Path, help="also write every row here")
+    args = ap.parse_args()
+    rows: list[dict] = []
+    print("| scenario | seed | background | trait | A [N] (truth) | C [N/(m/s)²] (truth) | frame |\n|---|---|---|---|---|---|---|")
+    for scenario in args.scenarios:
+        for background in args.backgrounds:
+            for seed in args.seeds:
+                for r in measure(scenario, seed, args.minutes, background, args.stage1, args.static_mass):
+                    rows.append(r)
+                    print(f"| {scenario} | {seed} | {background} | {r['trait']} | {r['A']:.0f} ({r['A_true']:.0f}; "
+                          f"{r['A_err']:+.0f} %) | {r['C']:.3f} ({r['C_true']:.3f}; {r['C_err']:+.0f} %) | {r['frame']} |",
+                          flush=True)
+    print()
+    print("\n".join(summary(rows)))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
