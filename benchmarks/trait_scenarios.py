@@ -11,7 +11,8 @@ their documented sizes and nothing tuned:
 Traits of the sedan: `logged` (the reference: the brake pressure is a channel, the logger removes gravity),
 `unlogged brake` (`--columns brk=none`), `specific force` (the accelerometer senses g x the true grade,
 `--acc-frame auto` decides the frame; roadload_attribution.sense_gravity), and both. The ev's logger has
-both itself (EV_TRAIT). `--static-mass` attributes what remains to the rotating inertia (static_mass).
+both itself (EV_TRAIT). `--static-mass` attributes what remains to the rotating inertia (static_mass);
+`--without EFFECT ...` switches effects off on the `all` background, one attribution row per call.
 
     PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/trait_scenarios.py --seeds 3 5 7 11 --minutes 50
 """
@@ -72,13 +73,14 @@ def road_load(folder: Path, columns: dict[str, str] | None, solver: str = "tukey
 
 
 def measure(scenario: str, seed: int, minutes: float, background: str, solver: str = "tukey",
-            static: bool = False) -> list[dict]:
-    """Every trait on one simulated drive; one row per trait with the errors against the truth."""
+            static: bool = False, without: tuple[str, ...] = ()) -> list[dict]:
+    """Every trait on one simulated drive; one row per trait with the errors against the truth. `without`
+    switches these effects off on the `all` background (attribution)."""
     from benchmarks.roadload_attribution import sense_gravity
     from phvehicle.datasets.simulator import EFFECTS, simulate, write_simulation
 
     with static_mass() if static else contextlib.nullcontext():
-        sim = simulate(seed, minutes, scenario, off=EFFECTS if background == "none" else ())
+        sim = simulate(seed, minutes, scenario, off=EFFECTS if background == "none" else without)
     traits = {EV_TRAIT: (EV_COLUMNS, 0.0)} if scenario == "ev" else \
         {t: ({"brk": "none"} if unlogged else None, kappa) for t, (unlogged, kappa) in TRAITS.items()}
     rows = []
@@ -121,6 +123,8 @@ def main() -> None:
     ap.add_argument("--stage1", default="tukey", help="stage 1's solver (TrainConfig.stage1; default: the fit's)")
     ap.add_argument("--static-mass", action="store_true",
                     help="simulate without rotating inertia, M_eff(G) = M (a counterfactual; see static_mass)")
+    ap.add_argument("--without", nargs="+", default=(), metavar="EFFECT",
+                    help="on the `all` background, switch these effects off (simulator EFFECTS)")
     ap.add_argument("--json", type=Path, help="also write every row here")
     args = ap.parse_args()
     rows: list[dict] = []
@@ -128,7 +132,7 @@ def main() -> None:
     for scenario in args.scenarios:
         for background in args.backgrounds:
             for seed in args.seeds:
-                for r in measure(scenario, seed, args.minutes, background, args.stage1, args.static_mass):
+                for r in measure(scenario, seed, args.minutes, background, args.stage1, args.static_mass, tuple(args.without)):
                     rows.append(r)
                     print(f"| {scenario} | {seed} | {background} | {r['trait']} | {r['A']:.0f} ({r['A_true']:.0f}; "
                           f"{r['A_err']:+.0f} %) | {r['C']:.3f} ({r['C_true']:.3f}; {r['C_err']:+.0f} %) | {r['frame']} |",
