@@ -14,7 +14,7 @@ Traits of the sedan: `logged` (the reference: the brake pressure is a channel, t
 both itself (EV_TRAIT). `--static-mass` attributes what remains to the rotating inertia (static_mass);
 `--without EFFECT ...` switches effects off on the `all` background, one attribution row per call.
 
-    PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/trait_scenarios.py --seeds 3 5 7 11 --minutes 50
+    PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/trait_scenarios.py   # 8 drives, 50 min
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def summary(rows: list[dict]) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", nargs="+", default=["sedan", "ev"], choices=["sedan", "ev"])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[3, 5, 7, 11])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[3, 5, 7, 11, 13, 17, 19, 23])
     ap.add_argument("--minutes", type=float, default=50.0)
     ap.add_argument("--backgrounds", nargs="+", default=["none", "all"], choices=["none", "all"])
     ap.add_argument("--stage1", default="tukey", help="stage 1's solver (TrainConfig.stage1; default: the fit's)")
