@@ -61,6 +61,10 @@ def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
                    help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
                         "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
                         f"nnodely projected gradient (default {TrainConfig.stage1})")
+    p.add_argument("--residual-bound", metavar="auto|B", help=(
+        "residual bound B in m/s^2 (overrides [residual] bound_mps2" + (" of every vehicle's model" if fleet else "")
+        + "); auto: the paper's 0.45 or a bound scaled with the backbone's error, whichever wins on the monitor "
+        "segment (docs/model.md)"))
     p.add_argument("--residual-lr", default=TrainConfig.residual_lr, metavar="paper|auto|LR",
                    help="stage-2 learning rate: the paper's 2e-4 (paper, default), chosen on the monitor segment "
                         "between it and Adam's default 1e-3 (auto: one more epoch selection), or a number")
@@ -138,9 +142,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", type=Path, nargs="?", help="drive log (default: the embedded synthetic drive)")
     p.add_argument("--out", type=Path, help="run folder (default: runs/<timestamp>)")
     identification_options(p, fleet=False)
-    p.add_argument("--residual-bound", metavar="auto|B", help=(
-        "residual bound B in m/s^2 (overrides [residual] bound_mps2); auto: the paper's 0.45 or a bound scaled "
-        "with the backbone's error, whichever wins on the monitor segment (docs/model.md)"))
 
     p = sub.add_parser("fleet", help="identify many vehicles (one Dask task each) with payload per trip",
                        description="Identify every vehicle of a manifest or folder on Dask distributed: a "

@@ -267,7 +267,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         raise ValueError(f"--mass must be in (0, 1e6] kg, got {args.mass}")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     summary = run_fleet(args.source, args.out, workers=args.workers, scheduler=args.scheduler, model=args.model,
-                        mass_kg=args.mass, columns=args.columns, config=train_config(args),
+                        mass_kg=args.mass, residual_bound=args.residual_bound, columns=args.columns, config=train_config(args),
                         blackbox=not args.no_blackbox, drop_invalid=args.drop_invalid, resample=args.resample,
                         force=args.force, quiet=args.quiet, log=say)
     n, failed = len(summary.rows), summary.failed

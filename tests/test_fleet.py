@@ -303,8 +303,8 @@ def test_trip_rows_follow_the_rows_the_preprocessing_drops(fleet_dir, tmp_path):
         f.to_csv(folder / f"trip{k:02d}.csv", index=False)
         raw_rows += len(f)
     (vehicle,) = read_inputs(tmp_path / "lagged")
-    options = {"columns": None, "model": None, "mass_kg": None, "config": CFG, "blackbox": False,
-               "drop_invalid": False, "resample": False}
+    options = {"columns": None, "model": None, "mass_kg": None, "residual_bound": None, "config": CFG,
+               "blackbox": False, "drop_invalid": False, "resample": False}
     job = VehicleJob(vehicle=vehicle, out=str(tmp_path / "out"), force=False, threads=1, children=False,
                      fingerprint=fingerprint(job_options(options), vehicle), **options)
     got = run_vehicle(job)
@@ -334,3 +334,30 @@ def test_between_trip_intervals_reach_the_fleet_row():
     assert out["road_load_C_N_per_mps2_between_se"] == 0.02
     metrics["uncertainty"]["between_trips"] = {}
     assert not any("between" in k for k in _uncertainties(metrics))
+
+
+def test_residual_bound_reaches_every_vehicle_and_its_fingerprint(fleet_dir, tmp_path, capsys):
+    """`fleet --residual-bound B` overrides each vehicle's bound_mps2 (the run's spec.toml holds it), changes
+    the fingerprint (a fleet of another bound is refitted, never reused), and a bad B is one line, exit 2,
+    before anything is written (in-process task, as above)."""
+    from phvehicle.cli import main
+    from phvehicle.fleet.inputs import read_inputs
+    from phvehicle.fleet.task import VehicleJob, fingerprint, job_options, run_vehicle
+
+    root, _ = fleet_dir
+    vehicle = next(v for v in read_inputs(root / "folder") if v.name == "car_a")
+    options = {"columns": None, "model": None, "mass_kg": None, "residual_bound": "3.4", "config": CFG,
+               "blackbox": False, "drop_invalid": False, "resample": False}
+    fp = fingerprint(job_options(options), vehicle)
+    assert fp != fingerprint(job_options({**options, "residual_bound": None}), vehicle)
+    job = VehicleJob(vehicle=vehicle, out=str(tmp_path / "out"), force=False, threads=1, children=False,
+                     fingerprint=fp, **options)
+    got = run_vehicle(job)
+    assert got["row"]["status"] == "ok", got["row"].get("error")
+    spec_text = (tmp_path / "out" / "vehicles" / "car_a" / "model" / "spec.toml").read_text()
+    assert "bound_mps2 = 3.4" in spec_text
+    out = tmp_path / "bad"
+    assert main(["fleet", str(root / "folder"), "--out", str(out), "--residual-bound", "-1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--residual-bound" in err[0]
+    assert not out.exists()

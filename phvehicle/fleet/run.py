@@ -16,6 +16,7 @@ from phvehicle.fleet.inputs import read_inputs
 from phvehicle.fleet.progress import FleetProgress
 from phvehicle.fleet.rows import error_row
 from phvehicle.fleet.task import ROWS_DIR, VehicleJob, completed, fingerprint, job_options, run_folder
+from phvehicle.models.spec import DEFAULT_SPEC, load_spec
 from phvehicle.report.run import RunError, check_out_dir
 from phvehicle.training.config import TrainConfig
 
@@ -37,7 +38,8 @@ class FleetSummary:
 
 
 def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler: str | None = None,
-              model: Path | None = None, mass_kg: float | None = None, columns: str | None = None,
+              model: Path | None = None, mass_kg: float | None = None, residual_bound: str | None = None,
+              columns: str | None = None,
               config: TrainConfig | None = None, blackbox: bool = True, drop_invalid: bool = False,
               resample: bool = False, force: bool = False, quiet: bool = False, children: bool = False,
               log: Log | None = None) -> FleetSummary:
@@ -54,10 +56,13 @@ def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler:
     if workers is not None and workers < 1:
         raise RunError(f"--workers must be >= 1, got {workers}")
     cfg = config or TrainConfig()
+    if residual_bound is not None:  # a bad bound is refused before anything is read or written
+        load_spec(DEFAULT_SPEC).with_bound(residual_bound)
     vehicles = read_inputs(source)
     out = check_out_dir(out)
     _check_fleet_dir(out)
-    options = {"columns": columns, "model": str(model) if model else None, "mass_kg": mass_kg, "config": cfg,
+    options = {"columns": columns, "model": str(model) if model else None, "mass_kg": mass_kg,
+               "residual_bound": None if residual_bound is None else str(residual_bound), "config": cfg,
                "blackbox": blackbox, "drop_invalid": drop_invalid, "resample": resample}
     with _locked(out):
         _remove_stale_staging(out)

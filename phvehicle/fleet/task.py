@@ -30,6 +30,7 @@ class VehicleJob:
     columns: str | None
     model: str | None
     mass_kg: float | None
+    residual_bound: str | None  # --residual-bound: overrides every vehicle's [residual] bound_mps2
     config: TrainConfig
     blackbox: bool
     drop_invalid: bool
@@ -117,6 +118,8 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     mass = v.mass_kg if v.mass_kg is not None else job.mass_kg
     if mass is not None:
         spec = spec.with_mass(mass)
+    if job.residual_bound is not None:
+        spec = spec.with_bound(job.residual_bound)
     drive, ranges = load_vehicle(v, job.columns, drop_invalid=job.drop_invalid, resample=job.resample)
     children = job.children
     if children is None:
