@@ -16,7 +16,7 @@ from phvehicle.fleet.inputs import read_inputs
 from phvehicle.fleet.progress import FleetProgress
 from phvehicle.fleet.rows import error_row
 from phvehicle.fleet.task import ROWS_DIR, VehicleJob, completed, fingerprint, job_options, run_folder
-from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+from phvehicle.models.spec import parse_bound
 from phvehicle.report.run import RunError, check_out_dir
 from phvehicle.training.config import TrainConfig
 
@@ -57,7 +57,7 @@ def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler:
         raise RunError(f"--workers must be >= 1, got {workers}")
     cfg = config or TrainConfig()
     if residual_bound is not None:  # a bad bound is refused before anything is read or written
-        load_spec(DEFAULT_SPEC).with_bound(residual_bound)
+        parse_bound(residual_bound)
     vehicles = read_inputs(source)
     out = check_out_dir(out)
     _check_fleet_dir(out)

@@ -60,6 +60,19 @@ def auto_bound(rmse_backbone: float) -> float:
     """B for `bound_mps2 = "auto"`: max(0.45, 0.45 x RMSE_FIR / 0.1087), capped at MAX_RESIDUAL_BOUND."""
     return float(min(max(PAPER_BOUND_MPS2, PAPER_BOUND_MPS2 * rmse_backbone / PAPER_FIR_RMSE), MAX_RESIDUAL_BOUND))
 
+def parse_bound(bound: str | float) -> float | None:
+    """A `--residual-bound` value: B in m/s^2, or None for "auto"; a SpecError names the option otherwise."""
+    if str(bound).strip().lower() == AUTO:
+        return None
+    try:
+        b = float(bound)
+    except ValueError:
+        raise SpecError(f"--residual-bound must be 'auto' or a number in m/s^2, got {bound!r}") from None
+    if not (math.isfinite(b) and 0 < b <= MAX_RESIDUAL_BOUND):
+        raise SpecError(f"--residual-bound must be in (0, {MAX_RESIDUAL_BOUND:g}] m/s^2, got {bound}")
+    return b
+
+
 FLOAT_LISTS = {"drive.pedal_knots": float}  # list keys whose (empty) default does not show the item type
 
 
@@ -173,14 +186,9 @@ class ModelSpec:
 
     def with_bound(self, bound: str | float) -> "ModelSpec":
         """A copy with another residual bound (`--residual-bound`): a number in m/s^2 or "auto"."""
-        if str(bound).strip().lower() == AUTO:
+        b = parse_bound(bound)
+        if b is None:
             return _replace(self, auto=self.auto | {"residual.bound_mps2"})
-        try:
-            b = float(bound)
-        except ValueError:
-            raise SpecError(f"--residual-bound must be 'auto' or a number in m/s^2, got {bound!r}") from None
-        if not (math.isfinite(b) and 0 < b <= MAX_RESIDUAL_BOUND):
-            raise SpecError(f"--residual-bound must be in (0, {MAX_RESIDUAL_BOUND:g}] m/s^2, got {bound}")
         return _replace(self, residual=dataclasses.replace(self.residual, bound_mps2=b), auto=self.auto - {"residual.bound_mps2"})
 
     def replace(self, **tables: Any) -> "ModelSpec":
