@@ -29,16 +29,24 @@ CASES: dict[str, tuple[str, ...]] = {
 }
 
 
-def stage1_road_load(folder: Path, replicates: int, true_altitude: bool = False) -> tuple[dict, dict, str]:
-    """A and C of the fit's final stage 1 on a simulated folder, the truth, and the accelerometer frame used."""
+def final_stage1(folder: Path, columns: dict[str, str] | None, cfg) -> tuple:
+    """`phvehicle fit`'s step 1 and final stage 1 on folder/drive.csv: (setup, backbone values, stage-1 result)."""
     from phvehicle.datasets.io import load_drive
     from phvehicle.models.spec import load_spec
+    from phvehicle.training import pipeline
+
+    s = pipeline._setup(load_drive(folder / "drive.csv", columns), load_spec(None), cfg)
+    values, res = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
+    return s, values, res
+
+
+def stage1_road_load(folder: Path, replicates: int, true_altitude: bool = False) -> tuple[dict, dict, str]:
+    """A and C of the fit's final stage 1 on a simulated folder, the truth, and the accelerometer frame used."""
     from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
 
     cfg = TrainConfig(bootstrap_replicates=replicates)
-    s = pipeline._setup(load_drive(folder / "drive.csv", {"alt": "true_alt"} if true_altitude else None), load_spec(None), cfg)
-    values, res = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
+    s, values, res = final_stage1(folder, {"alt": "true_alt"} if true_altitude else None, cfg)
     u = pipeline._uncertainty(s.spec, s.prep, s.ends.train, cfg, s.template, values, res)
     f = s.prep.acc_frame
     frame = f"kappa {f.kappa_hat:.3f} +- {f.kappa_se:.3f}: {f.decision} (kappa {f.kappa:g} used)"

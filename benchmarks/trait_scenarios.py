@@ -57,16 +57,11 @@ def static_mass() -> Iterator[None]:
 
 def road_load(folder: Path, columns: dict[str, str] | None, solver: str = "tukey") -> tuple[float, float, str]:
     """A [N] and C [N/(m/s)^2] of the fit's final stage 1 (default protocol) and the frame it decided."""
-    from phvehicle.datasets.io import load_drive
+    from benchmarks.roadload_attribution import final_stage1
     from phvehicle.report.evaluation import road_load_coefficients
-    from phvehicle.models.spec import load_spec
-    from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
 
-    cfg = TrainConfig(bootstrap_replicates=0, stage1=solver)
-    drive = load_drive(folder / "drive.csv", columns)
-    s = pipeline._setup(drive, load_spec(None), cfg)
-    values, _ = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
+    s, values, _ = final_stage1(folder, columns, TrainConfig(bootstrap_replicates=0, stage1=solver))
     A, C = road_load_coefficients(values, s.prep.scales, s.spec.mass)
     f = s.prep.acc_frame
     return A, C, f"{f.decision} ({f.kappa_hat:.2f})"
