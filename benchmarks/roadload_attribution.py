@@ -29,13 +29,14 @@ CASES: dict[str, tuple[str, ...]] = {
 }
 
 
-def final_stage1(folder: Path, columns: dict[str, str] | None, cfg) -> tuple:
-    """`phvehicle fit`'s step 1 and final stage 1 on folder/drive.csv: (setup, backbone values, stage-1 result)."""
+def final_stage1(folder: Path, columns: dict[str, str] | None, cfg, spec=None) -> tuple:
+    """`phvehicle fit`'s step 1 and final stage 1 on folder/drive.csv with `spec` (default: the packaged
+    model): (setup, backbone values, stage-1 result)."""
     from phvehicle.datasets.io import load_drive
     from phvehicle.models.spec import load_spec
     from phvehicle.training import pipeline
 
-    s = pipeline._setup(load_drive(folder / "drive.csv", columns), load_spec(None), cfg)
+    s = pipeline._setup(load_drive(folder / "drive.csv", columns), spec or load_spec(None), cfg)
     values, res = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
     return s, values, res
 

@@ -13,6 +13,8 @@ Traits of the sedan: `logged` (the reference: the brake pressure is a channel, t
 `--acc-frame auto` decides the frame; roadload_attribution.sense_gravity), and both. The ev's logger has
 both itself (EV_TRAIT). `--static-mass` attributes what remains to the rotating inertia (static_mass);
 `--without EFFECT ...` switches effects off on the `all` background, one attribution row per call.
+`--mass-factor truth` fits eq. (18) with the simulated car's own gamma_m(G) = M_eff(G) / M per gear (what a
+user who knows the rotating inertias states with `fit --mass-factor`); the default is the paper's static mass.
 
     PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/trait_scenarios.py   # 8 drives, 50 min
 """
@@ -55,20 +57,31 @@ def static_mass() -> Iterator[None]:
         Car.effective_mass = physical  # type: ignore[method-assign]
 
 
-def road_load(folder: Path, columns: dict[str, str] | None, solver: str = "tukey") -> tuple[float, float, str]:
+def true_mass_factor(truth: dict, single_speed: bool) -> str:
+    """The simulated car's gamma_m = M_eff(G) / M as `--mass-factor` takes it: per gear from neutral up, or
+    gear 1's for a drive read without its gear column (single speed)."""
+    m_eff, mass = truth["effective_mass_per_gear"], truth["mass_kg"]
+    gammas = [m_eff[str(g)] / mass for g in range(len(m_eff))]
+    return f"{gammas[1]:.6f}" if single_speed else ",".join(f"{x:.6f}" for x in gammas)
+
+
+def road_load(folder: Path, columns: dict[str, str] | None, solver: str = "tukey",
+              mass_factor: str | None = None) -> tuple[float, float, str]:
     """A [N] and C [N/(m/s)^2] of the fit's final stage 1 (default protocol) and the frame it decided."""
     from benchmarks.roadload_attribution import final_stage1
+    from phvehicle.models.spec import load_spec
     from phvehicle.report.evaluation import road_load_coefficients
     from phvehicle.training.config import TrainConfig
 
-    s, values, _ = final_stage1(folder, columns, TrainConfig(bootstrap_replicates=0, stage1=solver))
+    spec = load_spec(None) if mass_factor is None else load_spec(None).with_mass_factor(mass_factor)
+    s, values, _ = final_stage1(folder, columns, TrainConfig(bootstrap_replicates=0, stage1=solver), spec)
     A, C = road_load_coefficients(values, s.prep.scales, s.spec.mass)
     f = s.prep.acc_frame
     return A, C, f"{f.decision} ({f.kappa_hat:.2f})"
 
 
 def measure(scenario: str, seed: int, minutes: float, background: str, solver: str = "tukey",
-            static: bool = False, without: tuple[str, ...] = ()) -> list[dict]:
+            static: bool = False, without: tuple[str, ...] = (), mass_factor: str = "none") -> list[dict]:
     """Every trait on one simulated drive; one row per trait with the errors against the truth. `without`
     switches these effects off on the `all` background (attribution)."""
     from benchmarks.roadload_attribution import sense_gravity
@@ -86,7 +99,8 @@ def measure(scenario: str, seed: int, minutes: float, background: str, solver: s
             if kappa:
                 sense_gravity(folder, kappa)
             truth = json.loads((folder / "truth.json").read_text())
-            A, C, frame = road_load(folder, columns, solver)
+            gamma = true_mass_factor(truth, (columns or {}).get("gear") == "none") if mass_factor == "truth" else None
+            A, C, frame = road_load(folder, columns, solver, gamma)
             A0, C0 = truth["road_load_A_N"], truth["road_load_C_N_per_mps2"]
             rows.append({"scenario": scenario, "seed": seed, "background": background, "trait": trait,
                          "A": A, "C": C, "A_true": A0, "C_true": C0, "A_err": 100 * (A / A0 - 1),
@@ -120,6 +134,8 @@ def main() -> None:
                     help="simulate without rotating inertia, M_eff(G) = M (a counterfactual; see static_mass)")
     ap.add_argument("--without", nargs="+", default=(), metavar="EFFECT",
                     help="on the `all` background, switch these effects off (simulator EFFECTS)")
+    ap.add_argument("--mass-factor", choices=["none", "truth"], default="none",
+                    help="eq. (18)'s gamma_m: the paper's static mass (none) or the simulated car's M_eff(G) / M (truth)")
     ap.add_argument("--json", type=Path, help="also write every row here")
     args = ap.parse_args()
     rows: list[dict] = []
@@ -127,7 +143,8 @@ def main() -> None:
     for scenario in args.scenarios:
         for background in args.backgrounds:
             for seed in args.seeds:
-                for r in measure(scenario, seed, args.minutes, background, args.stage1, args.static_mass, tuple(args.without)):
+                for r in measure(scenario, seed, args.minutes, background, args.stage1, args.static_mass, tuple(args.without),
+                                 args.mass_factor):
                     rows.append(r)
                     print(f"| {scenario} | {seed} | {background} | {r['trait']} | {r['A']:.0f} ({r['A_true']:.0f}; "
                           f"{r['A_err']:+.0f} %) | {r['C']:.3f} ({r['C_true']:.3f}; {r['C_err']:+.0f} %) | {r['frame']} |",

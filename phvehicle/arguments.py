@@ -53,6 +53,10 @@ def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
                    if fleet else "model TOML (default: the packaged default.toml)")
     p.add_argument("--mass", type=float, help="mass in kg for vehicles without a manifest mass_kg"
                    if fleet else "vehicle mass in kg (overrides [vehicle] mass_kg)")
+    p.add_argument("--mass-factor", metavar="GAMMA[,GAMMA...]", help=(
+        "mass factor gamma_m = M_eff / M of the rotating parts (overrides [vehicle] mass_factor"
+        + (" of every vehicle's model" if fleet else "") + "): one number, or one per gear from neutral (0) up, comma-separated; "
+        "1 is the paper's static mass (docs/model.md)"))
     p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
     p.add_argument("--acc-lag", default=TrainConfig.acc_lag, metavar="auto|off|SECONDS",
                    help="delay of the acceleration behind dv/dt: estimated and removed when >= 2 samples (auto, "

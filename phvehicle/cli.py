@@ -232,6 +232,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         spec = spec.with_mass(args.mass)
     if args.residual_bound is not None:
         spec = spec.with_bound(args.residual_bound)
+    if args.mass_factor is not None:
+        spec = spec.with_mass_factor(args.mass_factor)
     cfg = train_config(args)
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
@@ -267,7 +269,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         raise ValueError(f"--mass must be in (0, 1e6] kg, got {args.mass}")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     summary = run_fleet(args.source, args.out, workers=args.workers, scheduler=args.scheduler, model=args.model,
-                        mass_kg=args.mass, residual_bound=args.residual_bound, columns=args.columns, config=train_config(args),
+                        mass_kg=args.mass, residual_bound=args.residual_bound, mass_factor=args.mass_factor, columns=args.columns, config=train_config(args),
                         blackbox=not args.no_blackbox, drop_invalid=args.drop_invalid, resample=args.resample,
                         force=args.force, quiet=args.quiet, log=say)
     n, failed = len(summary.rows), summary.failed

@@ -34,6 +34,10 @@ SPECS = {
     "pedal_hyperbola": {"drive": {"gears": [1], "pedal_map": True, "pedal_knots": [20.0], "pedal_power": True,
                                   "pedal_knee_mps": 12.3}, "brake": {"motion_gate": False}},
     "residual_off": {"residual": {"enabled": False}},
+    # eq. (18) over gamma_m(G) M: one factor per gear from neutral up (gear 2 not in the spec), and one for a single speed
+    "mass_factor_per_gear": {"vehicle": {"mass_factor": [1.02, 1.31, 1.16, 1.09, 1.06, 1.04, 1.03]},
+                             "drive": {"gears": [1, 3, 4, 5, 6]}},
+    "mass_factor_single_speed": {"vehicle": {"mass_factor": 1.05}, "drive": {"gears": [1]}},
     "c0_c1_c2_short_kernels": {"vehicle": {"n_h": 10}, "road": {"terms": ["c0", "c1", "c2"]},
                                "residual": {"hidden": [16, 8, 4], "features": ["drive_history", "velocity"]}},
 }
@@ -88,7 +92,8 @@ def _outputs(impl: str, c: dict) -> dict[str, np.ndarray]:
         if "residual" not in vm.channels:
             pytest.skip("no residual: stage 2 does not run")
         from phvehicle.models.features import FeatureMap, stack_first_layer
-        from phvehicle.models.frozen import BACKBONE_INPUT, build_frozen
+        from phvehicle.models.channels import inverse_mass_factor_at
+        from phvehicle.models.frozen import BACKBONE_INPUT, INVERSE_MASS_INPUT, build_frozen
         from phvehicle.training.stage2 import first_layer_layout, residual_values
 
         fmap = FeatureMap(vm.spec, SCALES)
@@ -98,6 +103,9 @@ def _outputs(impl: str, c: dict) -> dict[str, np.ndarray]:
         a_fir = run_graph(vm, w)["a_fir"]
         tr = build_frozen(vm.spec, SCALES, start, z.shape[1], 7)
         x = {"z": z[:, None, :], BACKBONE_INPUT: a_fir[:, None, None], TARGET: np.zeros((len(z), 1, 1))}
+        inv = inverse_mass_factor_at(vm.spec, c["series"]["gear"][c["ends"]], len(z))
+        if inv is not None:
+            x[INVERSE_MASS_INPUT] = inv[:, None, None]
         return run_graph(tr, x)
     if impl.startswith("fused"):
         model = fused.fused_model(vm, torch.float32 if impl in ("fused_float32", "fused_a_hat_path") else torch.float64)

@@ -35,8 +35,9 @@ class TripGain:
 
 
 def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, ends: np.ndarray, s: np.ndarray, c0: float,
-              block_m: float, replicates: int, seed: int) -> TripGain:
-    """gamma_k and its replicates from one trip's windows (`outputs` of the graph at `ends`)."""
+              block_m: float, replicates: int, seed: int, inverse_mass: np.ndarray | float = 1.0) -> TripGain:
+    """gamma_k and its replicates from one trip's windows (`outputs` of the graph at `ends`; `inverse_mass`:
+    1 / the mass factor per window, by which eq. (18) divides the channels)."""
     sign = {k.name: float(k.sign) for k in kinds()}  # as the channels enter eq. (18)
     output = {k.name: k.output for k in kinds()}
     zeros = np.zeros_like(target)
@@ -44,6 +45,7 @@ def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, ends: np.nd
     aero = part("road") - c0
     scaled = sign["drive"] * part("drive") + sign["brake"] * part("brake") + sign["road"] * aero
     fixed = sign["grade"] * part("grade") + sign["road"] * c0 + sign["residual"] * part("residual")
+    scaled, fixed = scaled * inverse_mass, fixed * inverse_mass
     y = np.asarray(target, dtype=np.float64) - fixed
     if y.size < MIN_WINDOWS or np.ptp(scaled) == 0:
         return TripGain(float("nan"), np.full(replicates, np.nan), int(y.size))
@@ -52,9 +54,11 @@ def trip_gain(outputs: Mapping[str, np.ndarray], target: np.ndarray, ends: np.nd
 
 
 def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float,
-             weights: list[float]) -> tuple[list[dict], str]:
+             weights: list[float], mass_factor: float = 1.0) -> tuple[list[dict], str]:
     """Delta m_k [kg] with its standard error and 95 % interval per trip, and the reference used
-    (`weights`: the trips' distances, for the mean trip when no trip is a reference)."""
+    (`weights`: the trips' distances, for the mean trip when no trip is a reference). A payload adds to the
+    effective mass: Delta m = gamma_m M_ref (gamma_ref / gamma_k - 1) with the model's mass factor gamma_m
+    (its mean over the windows for a per-gear one; 1 by default, which underestimates Delta m by M_eff / M)."""
     ref = [i for i, (g, r) in enumerate(zip(gains, reference)) if r and np.isfinite(g.gain)]
     if ref:
         var = np.array([np.var(gains[i].replicates, ddof=1) for i in ref])
@@ -68,12 +72,14 @@ def payloads(gains: list[TripGain], reference: list[bool], mass_kg: float,
         g_ref = float(np.sum(w * [gains[i].gain for i in use]) / np.sum(w)) if use else 1.0
         rep_ref = (np.sum(w[:, None] * np.stack([gains[i].replicates for i in use]), axis=0) / np.sum(w)) if use else 1.0
         label = f"the vehicle's distance-weighted mean trip (no reference trips; nominal {mass_kg:g} kg)"
+    if mass_factor != 1.0:
+        label += f", mass factor {mass_factor:.4g}"
     out = []
     for g in gains:
         if not np.isfinite(g.gain):
             out.append({"payload_kg": None, "payload_se_kg": None, "payload_lo_kg": None, "payload_hi_kg": None})
             continue
-        iv = interval(float(payload_samples(g.gain / g_ref, mass_kg)), payload_samples(g.replicates / rep_ref, mass_kg),
-                      "kg")
+        m_eff = mass_kg * mass_factor
+        iv = interval(float(payload_samples(g.gain / g_ref, m_eff)), payload_samples(g.replicates / rep_ref, m_eff), "kg")
         out.append({"payload_kg": iv.value, "payload_se_kg": iv.se, "payload_lo_kg": iv.lo, "payload_hi_kg": iv.hi})
     return out, label

@@ -16,7 +16,7 @@ from phvehicle.fleet.inputs import read_inputs
 from phvehicle.fleet.progress import FleetProgress
 from phvehicle.fleet.rows import error_row
 from phvehicle.fleet.task import ROWS_DIR, VehicleJob, completed, fingerprint, job_options, run_folder
-from phvehicle.models.spec import parse_bound
+from phvehicle.models.spec import parse_bound, parse_mass_factor
 from phvehicle.report.run import RunError, check_out_dir
 from phvehicle.training.config import TrainConfig
 
@@ -39,7 +39,7 @@ class FleetSummary:
 
 def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler: str | None = None,
               model: Path | None = None, mass_kg: float | None = None, residual_bound: str | None = None,
-              columns: str | None = None,
+              mass_factor: str | None = None, columns: str | None = None,
               config: TrainConfig | None = None, blackbox: bool = True, drop_invalid: bool = False,
               resample: bool = False, force: bool = False, quiet: bool = False, children: bool = False,
               log: Log | None = None) -> FleetSummary:
@@ -58,12 +58,16 @@ def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler:
     cfg = config or TrainConfig()
     if residual_bound is not None:  # a bad bound is refused before anything is read or written
         parse_bound(residual_bound)
+    if mass_factor is not None:
+        parse_mass_factor(mass_factor)
     vehicles = read_inputs(source)
     out = check_out_dir(out)
     _check_fleet_dir(out)
     options = {"columns": columns, "model": str(model) if model else None, "mass_kg": mass_kg,
                "residual_bound": None if residual_bound is None else str(residual_bound), "config": cfg,
                "blackbox": blackbox, "drop_invalid": drop_invalid, "resample": resample}
+    if mass_factor is not None:  # only when given: the fingerprints of folders fitted without it stay valid
+        options["mass_factor"] = str(mass_factor)
     with _locked(out):
         _remove_stale_staging(out)
         stored: dict[str, dict[str, Any]] = {}

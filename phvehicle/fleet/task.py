@@ -39,6 +39,7 @@ class VehicleJob:
     threads: int
     children: bool | None  # in-fit child processes: None = where the worker process may start them
     fingerprint: str
+    mass_factor: str | None = None  # --mass-factor: overrides every vehicle's [vehicle] mass_factor
 
 
 def run_folder(out: str | Path, vehicle: str) -> Path:
@@ -120,6 +121,8 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
         spec = spec.with_mass(mass)
     if job.residual_bound is not None:
         spec = spec.with_bound(job.residual_bound)
+    if job.mass_factor is not None:
+        spec = spec.with_mass_factor(job.mass_factor)
     drive, ranges = load_vehicle(v, job.columns, drop_invalid=job.drop_invalid, resample=job.resample)
     children = job.children
     if children is None:

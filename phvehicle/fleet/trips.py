@@ -25,6 +25,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
     moving = v >= result.config.min_speed_mps
     ends = valid_ends(seg, result.ends.history, moving)
     out = ev.outputs_at(vm, prep, ends)
+    gamma = np.broadcast_to(ev.mass_factor_at(vm, prep, ends), ends.shape)
     c0 = float(np.ravel(result.values.get("c0", [0.0]))[0])
     ranges = ev.input_ranges(prep, prep.splits.train, vm.input_names)  # as metrics.json's extrapolation guard
     flags = ev.outside_range(prep, ends, ranges, vm.windows)
@@ -44,7 +45,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
         e = ends[pick]
         cfg = result.config
         gains.append(trip_gain(sub, prep.acc_bar[e], e, prep.s, c0, cfg.bootstrap_block_m,
-                               cfg.bootstrap_replicates or DEFAULT_REPLICATES, cfg.seed))
+                               cfg.bootstrap_replicates or DEFAULT_REPLICATES, cfg.seed, 1.0 / gamma[pick]))
         val = prep.splits.val[e]
         rows.append({
             "vehicle": vehicle,
@@ -58,7 +59,8 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
             "rmse_all": ev.rmse(sub["a_hat"], prep.acc_bar[e]),
             "outside_training_range": float(outside[pick].mean()) if outside is not None and pick.any() else None,
         })
-    dm, label = payloads(gains, [t.reference for t in trips], result.spec.mass, [r["km"] for r in rows])
+    dm, label = payloads(gains, [t.reference for t in trips], result.spec.mass, [r["km"] for r in rows],
+                         float(np.mean(gamma)) if gamma.size else 1.0)
     for row, g, d in zip(rows, gains, dm):
         row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_se": _se(g.replicates), **d,
                     "payload_reference": label})

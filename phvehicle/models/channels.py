@@ -16,7 +16,7 @@ import numpy as np
 
 from phvehicle.datasets.preprocessing import REGEN_INPUT
 from phvehicle.models.nnadapter import nn
-from phvehicle.models.spec import ModelSpec
+from phvehicle.models.spec import ModelSpec, mass_factors
 
 G = 9.81  # m/s^2
 N_ALT_WINDOW = 21
@@ -86,6 +86,41 @@ def gear_centers(spec: ModelSpec) -> list[int]:
 def gear_onehot(ctx: GraphInputs) -> Any:
     """Exact one-hot of the integer gear; Rectangular membership of centers [0, gears...]."""
     return nn.Fuzzify(centers=gear_centers(ctx.spec), functions="Rectangular")(ctx.gear.last())
+
+
+def inverse_mass_factor(ctx: GraphInputs) -> Any | None:
+    """1 / gamma_m(G_k) of eq. (18) with rotating inertia, as a stream: None for the paper's static mass, a
+    Constant for one factor, else the gear one-hot weighted by one constant per gear center."""
+    inv = inverse_mass_factors(ctx.spec)
+    if inv is None:
+        return None
+    if np.all(inv == inv[0]):
+        return nn.Constant("inv_mass_factor", values=[float(inv[0])])
+    onehot = gear_onehot(ctx)
+    out = None
+    for i, x in enumerate(inv):
+        term = nn.Select(onehot, i) * nn.Constant(f"inv_mass_factor_{i}", values=[float(x)])
+        out = term if out is None else out + term
+    return out
+
+
+def inverse_mass_factors(spec: ModelSpec) -> np.ndarray | None:
+    """1 / gamma_m per gear center [neutral, *gears]; None when every factor is 1 (the paper's eq. 18)."""
+    f = np.asarray(mass_factors(spec), dtype=np.float64)
+    return None if np.all(f == 1.0) else 1.0 / f
+
+
+def inverse_mass_factor_at(spec: ModelSpec, gear: np.ndarray | None, n: int) -> np.ndarray | None:
+    """1 / gamma_m(G_k) for n samples of a gear series (the graph's Rectangular membership: the nearest
+    center); without a gear series the drive is single speed, in gear 1 throughout."""
+    inv = inverse_mass_factors(spec)
+    if inv is None:
+        return None
+    if gear is None or np.all(inv == inv[0]):
+        return np.full(n, inv[min(1, inv.size - 1)])
+    c = np.asarray(gear_centers(spec), dtype=np.float64)
+    mids = c[:-1] + np.abs(np.diff(c)) / 2
+    return inv[np.searchsorted(mids, np.asarray(gear, dtype=np.float64), side="right")]
 
 
 def drive_channel(ctx: GraphInputs) -> Channel:

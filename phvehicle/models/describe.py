@@ -23,6 +23,7 @@ def describe(path: str | Path | None = None) -> dict[str, Any]:
         "source": spec.source,
         "history": spec.n_h,
         "mass_kg": spec.mass,
+        "mass_factor": list(spec.vehicle.mass_factor),
         "sample_time_s": spec.vehicle.sample_time_s,
         "grade_mode": spec.grade.mode if spec.grade.enabled else None,
         "channels": order,
@@ -31,14 +32,18 @@ def describe(path: str | Path | None = None) -> dict[str, Any]:
         "parameters": {n: {"shape": list(i.shape), "constraint": i.constraint, "channel": i.channel}
                        for n, i in vm.params.items()},
         "inputs": {n: w for n, w in vm.windows.items()},
-        "momentum_balance": f"a_hat = ({terms.lstrip('+ ').strip()}) / M   (eq. 18)",
+        "momentum_balance": f"a_hat = ({terms.lstrip('+ ').strip()}) / "
+                            + ("M   (eq. 18)" if set(spec.vehicle.mass_factor) == {1.0} else "(gamma_m(G) M)   (eq. 18 with the mass factor)"),
         "residual_bound_mps2": spec.residual.bound_mps2 if spec.residual.enabled else None,
         "auto": sorted(spec.auto),
     }
 
 
 def render(info: dict[str, Any]) -> str:
-    lines = [f"model {info['source']}: M = {info['mass_kg']} kg, n_h = {info['history']}, dt = {info['sample_time_s']} s",
+    gamma = info["mass_factor"]
+    mf = "" if set(gamma) == {1.0} else f", gamma_m = {gamma[0]:g}" if len(gamma) == 1 else \
+        f", gamma_m = {', '.join(f'{g:g}' for g in gamma)} (gears 0 to {len(gamma) - 1})"
+    lines = [f"model {info['source']}: M = {info['mass_kg']} kg{mf}, n_h = {info['history']}, dt = {info['sample_time_s']} s",
              f"  {info['momentum_balance']}", "  channels:"]
     for c in info["channels"]:
         d = info["channel_details"][c]

@@ -3,7 +3,7 @@
 In stage 2 the backbone a_FIR is frozen (section 4) and z_k is parameter-free (`features`), so both
 are evaluated once per window and enter this graph as inputs:
 
-    a_hat = momentum_balance({"residual": B tanh(f(z_k))}, backbone=a_FIR)
+    a_hat = momentum_balance({"residual": B tanh(f(z_k))}, backbone=a_FIR, inverse_mass_factor=1 / gamma_m(G_k))
 
 with the same MLP f, the same losses 'fit' and 'pen' of eq. (46) and the same parameters as the full
 vehicle graph, except that the first layer's per-group weights `res_W1_<group>` are one matrix
@@ -25,6 +25,7 @@ from phvehicle.models.spec import ModelSpec
 from phvehicle.models.vehicle import TARGET, VehicleModel, add_residual_losses, momentum_balance
 
 BACKBONE_INPUT = "a_fir_in"  # the frozen backbone's a_FIR per window
+INVERSE_MASS_INPUT = "inv_mass_factor_in"  # 1 / gamma_m(G_k) per window, with a mass factor (eq. 18)
 
 
 @nnadapter.quietly
@@ -36,7 +37,8 @@ def build_frozen(spec: ModelSpec, scales: Mapping[str, float], residual_values: 
     f, params = ch.mlp(feature_input(dim), spec.residual.hidden, "res", np.random.default_rng(seed),
                        zero_last=True, owner="residual", init=init)
     residual = ch.bounded(spec, f)
-    a_hat = momentum_balance({"residual": residual}, backbone=nn.Input(BACKBONE_INPUT).last())
+    inv_m = nn.Input(INVERSE_MASS_INPUT).last() if ch.inverse_mass_factors(spec) is not None else None
+    a_hat = momentum_balance({"residual": residual}, backbone=nn.Input(BACKBONE_INPUT).last(), inverse_mass_factor=inv_m)
     m = nn.Modely(visualizer=None, seed=seed)
     m.addModel("residual", [nn.Output("a_res", residual)])
     m.addModel("full", [nn.Output("a_hat", a_hat)])

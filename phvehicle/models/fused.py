@@ -67,6 +67,7 @@ class FusedPlan:
         self.b1 = np.zeros(0)
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []  # later residual layers (W, b); last has no tanh
         self.bound = 0.0
+        self.inverse_mass = np.ones(0)  # 1 / gamma_m per gear center (eq. 18 amended; ones: the paper's static mass)
         self.kinds: list[tuple[str, int, bool, float, float, int, bool]] = []
         self.folds: dict[str, Any] = {}  # present backbone kind -> its `registry.Fold`
         self.v_index: int | None = None  # index in u of the newest speed sample (quadratic terms)
@@ -81,7 +82,7 @@ def fused_plan(vm: VehicleModel) -> FusedPlan:
     without a fold raise ExportError.
     """
     from phvehicle.models import nnadapter
-    from phvehicle.models.channels import gear_centers
+    from phvehicle.models.channels import gear_centers, inverse_mass_factors
     from phvehicle.models.registry import FoldContext, kinds, present
     from phvehicle.models.vehicle import TARGET
 
@@ -114,6 +115,8 @@ def fused_plan(vm: VehicleModel) -> FusedPlan:
             plan.n_u += spec.n_h
     plan.centers = np.asarray(gear_centers(spec), dtype=np.float64)
     n_c = plan.centers.size
+    inv_m = inverse_mass_factors(spec)
+    plan.inverse_mass = np.ones(n_c) if inv_m is None else np.array([_f32(x) for x in inv_m])  # as the graph's Constants
     sc = {k: _f32(v) for k, v in scales.items()}
 
     def rows(name: str, first: int, count: int) -> np.ndarray:
@@ -250,6 +253,9 @@ class FusedVehicle(torch.nn.Module):
         self.bs = torch.nn.ParameterList([torch.nn.Parameter(b, requires_grad=False) for b in bs])
         self.bound = float(plan.bound)
         self.has_res = h0 > 0
+        inv_m = np.asarray(plan.inverse_mass, dtype=np.float64)
+        self.register_buffer("inv_m", t64(inv_m))
+        self.register_buffer("inv_m32", t(inv_m))
         # every kind of the registry, in eq. (18) order: its column, gear gating, constant, v^2 term, sign
         bb = [x for x in plan.kinds if x[6]]
         self.register_buffer("k_base", torch.as_tensor([x[1] for x in bb], dtype=torch.long))
@@ -265,26 +271,28 @@ class FusedVehicle(torch.nn.Module):
         self.vi = plan.v_index if plan.v_index is not None else -1
         self.dtype_ = dtype
         # the a_hat-only path: eq. (18) is linear in u for a given gear except for the v^2 terms, so the
-        # backbone folds into one column per gear, A_lin, a constant and c2s v^2; momentum_balance
-        # itself combines the folded columns
+        # backbone folds into one column per gear, A_lin, a constant and c2s v^2 per gear; momentum_balance
+        # itself combines the folded columns (and divides each gear's by its gamma_m)
         n_c, n_u = self.n_c, plan.n_u
         folds = plan.folds
-        lin = momentum_balance({n: f.cols for n, f in folds.items()})
+        lin = momentum_balance({n: np.zeros((n_u, n_c)) + f.cols for n, f in folds.items()}, inverse_mass_factor=inv_m[None, :])
         lin = np.zeros((n_u, n_c)) + (0.0 if lin is None else lin)
-        const = momentum_balance({n: f.const for n, f in folds.items()})
-        const = 0.0 if const is None else float(const)
-        c2 = momentum_balance({n: f.v2 for n, f in folds.items() if f.v2 is not None})
-        self.c2s = 0.0 if c2 is None else float(c2)  # a_hat gets + c2s v^2
+        const = momentum_balance({n: np.full(n_c, float(f.const)) for n, f in folds.items()}, inverse_mass_factor=inv_m)
+        const = np.zeros(n_c) if const is None else const
+        c2 = momentum_balance({n: np.full(n_c, float(f.v2)) for n, f in folds.items() if f.v2 is not None}, inverse_mass_factor=inv_m)
+        c2s = np.zeros(n_c) if c2 is None else c2  # a_hat gets + c2s[g] v^2
+        self.register_buffer("c2s", t64(c2s))
+        self.register_buffer("c2s32", t(c2s))
         # float32: one matrix [A_res | A_lin] for residual and backbone; float64 keeps them apart
         self.one_matmul = dtype == torch.float32 and h0 > 0
         self.register_buffer("A_lin", t64(lin))
         self.register_buffer("A_all", t(np.concatenate([k * plan.A[:, :h0], lin], axis=1)))
-        self.register_buffer("lin_bias", t64(np.full(n_c, const)))
-        self.register_buffer("lin_bias32", t(np.full(n_c, const)))
+        self.register_buffer("lin_bias", t64(const))
+        self.register_buffer("lin_bias32", t(const))
         # numpy copies for `step`
         self._np = dict(mids=np.asarray(mids, dtype=np.float64), A=np.concatenate([plan.A[:, :h0], lin], axis=1),
                         G1b=plan.G1 + plan.b1[None, :] if h0 else None, layers=plan.layers, const=const,
-                        c2s=self.c2s)
+                        c2s=c2s, inv_m=inv_m)
 
     def _mlp(self, z: torch.Tensor) -> torch.Tensor:
         """Delta a_res = B tanh(f) from the first layer's pre-activation z [B, h0]."""
@@ -308,11 +316,13 @@ class FusedVehicle(torch.nn.Module):
         a_fir = torch.zeros(B, dtype=torch.float64, device=u.device)
         for i, s in enumerate(self.k_sign):
             a_fir = a_fir + s * a[:, i]
+        inv_m = self.inv_m[idx]
+        a_fir = a_fir * inv_m
         if self.has_res:
             a_res = self._mlp(torch.addmm(self.G1b[idx], u, self.A_res)).to(torch.float64)
         else:
             a_res = torch.zeros(B, dtype=torch.float64, device=u.device)
-        every = torch.cat([(a_fir + self.s_res * a_res).reshape(B, 1), a_fir.reshape(B, 1), a, a_res.reshape(B, 1)], dim=1)
+        every = torch.cat([(a_fir + self.s_res * a_res * inv_m).reshape(B, 1), a_fir.reshape(B, 1), a, a_res.reshape(B, 1)], dim=1)
         return every.index_select(1, self.out_order)
 
     @torch.jit.export
@@ -327,15 +337,15 @@ class FusedVehicle(torch.nn.Module):
             a = (y[:, self.h0:] + self.lin_bias32).gather(1, idx.reshape(B, 1))[:, 0]
             if self.vi >= 0:
                 v = u[:, self.vi]
-                a = a + self.c2s * (v * v)
-            return (a + self.s_res * self._mlp(y[:, :self.h0] + self.G1b[idx])).to(torch.float64)
+                a = a + self.c2s32[idx] * (v * v)
+            return (a + self.s_res * self._mlp(y[:, :self.h0] + self.G1b[idx]) * self.inv_m32[idx]).to(torch.float64)
         u64 = u.to(torch.float64)
         a = torch.addmm(self.lin_bias, u64, self.A_lin).gather(1, idx.reshape(B, 1))[:, 0]
         if self.vi >= 0:
             v = u64[:, self.vi]
-            a = a + self.c2s * (v * v)
+            a = a + self.c2s[idx] * (v * v)
         if self.has_res:
-            a = a + self.s_res * self._mlp(torch.addmm(self.G1b[idx], u, self.A_res)).to(torch.float64)
+            a = a + self.s_res * self._mlp(torch.addmm(self.G1b[idx], u, self.A_res)).to(torch.float64) * self.inv_m[idx]
         return a
 
     # ---- array helpers ---------------------------------------------------------------------------
@@ -398,16 +408,16 @@ class FusedVehicle(torch.nn.Module):
             if p.gear_input is not None else 0
         y = u @ q["A"]
         h0 = p.h0
-        a = float(y[h0 + idx]) + q["const"]
+        a = float(y[h0 + idx]) + q["const"][idx]
         if self.vi >= 0:
-            a += q["c2s"] * u[self.vi] * u[self.vi]
+            a += q["c2s"][idx] * u[self.vi] * u[self.vi]
         if h0:
             z = np.tanh(y[:h0] + q["G1b"][idx])
             layers = q["layers"]
             for w, b in layers[:-1]:
                 z = np.tanh(z @ w + b)
             w, b = layers[-1]
-            a += self.s_res * p.bound * math.tanh(float(z @ w[:, 0]) + float(b[0]))
+            a += self.s_res * p.bound * math.tanh(float(z @ w[:, 0]) + float(b[0])) * q["inv_m"][idx]
         return a
 
 

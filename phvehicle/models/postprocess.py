@@ -75,21 +75,24 @@ class Forces:
         return self.signed_sum()
 
 
-def forces(outputs: Mapping[str, np.ndarray], mass: float) -> Forces:
-    """Forces from graph outputs; a disabled channel contributes zero."""
+def forces(outputs: Mapping[str, np.ndarray], mass: float, mass_factor: np.ndarray | float = 1.0) -> Forces:
+    """Forces from graph outputs; a disabled channel contributes zero. The channel streams are F / M; the
+    momentum rates are p_dot = gamma_m M a (eq. 18 with the mass factor gamma_m per sample, 1 by default)."""
     n = len(outputs["a_hat"])
     zero = np.zeros(n)
     get = lambda k: mass * np.asarray(outputs.get(k, zero), dtype=np.float64)  # noqa: E731
-    return Forces({k.name: get(k.output) for k in kinds()}, get("a_fir"), get("a_hat"))
+    return Forces({k.name: get(k.output) for k in kinds()}, mass_factor * get("a_fir"), mass_factor * get("a_hat"))
 
 
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if np.size(x) else float("nan")
 
 
-def storage(v: np.ndarray, altitude: np.ndarray | None, mass: float) -> dict[str, np.ndarray | None]:
-    """Measured storage of eq. (7): K = M v^2 / 2, U = M g h, H = K + U (U is None without a profile)."""
-    K = 0.5 * mass * v ** 2
+def storage(v: np.ndarray, altitude: np.ndarray | None, mass: float,
+            mass_factor: np.ndarray | float = 1.0) -> dict[str, np.ndarray | None]:
+    """Measured storage of eq. (7): K = gamma_m M v^2 / 2, U = M g h, H = K + U (U is None without a profile).
+    With a per-gear gamma_m, K steps at a gear change (the clutch's exchange, which no port carries)."""
+    K = 0.5 * mass * mass_factor * v ** 2
     U = mass * G * (altitude - altitude[0]) if altitude is not None else None
     return {"K": K, "U": U, "H": K + U if U is not None else None}
 
@@ -107,7 +110,8 @@ def window_mean(x: np.ndarray, n: int = WINDOW) -> np.ndarray:
 
 def diagnostics(outputs: Mapping[str, np.ndarray], v: np.ndarray, grade: np.ndarray | None,
                 altitude: np.ndarray | None, mass: float, dt: float,
-                values: Mapping[str, np.ndarray], infos: Mapping[str, ParamInfo]) -> dict[str, Any]:
+                values: Mapping[str, np.ndarray], infos: Mapping[str, ParamInfo],
+                mass_factor: np.ndarray | float = 1.0) -> dict[str, Any]:
     """Port-power diagnostics over one contiguous stretch of samples.
 
     - Power identity (Proposition 1, eq. 22): H_dot_model - v (F_drive - F_road - F_brake), with
@@ -117,7 +121,7 @@ def diagnostics(outputs: Mapping[str, np.ndarray], v: np.ndarray, grade: np.ndar
     - Residual power RMS(v F_res), reported apart from the certificate (section 2.2).
     - The measured storage rate over 1.25 s windows against the model's mean port power v u_theta.
     """
-    F = forces(outputs, mass)
+    F = forces(outputs, mass, mass_factor)
     mgh = -F["grade"]  # M g h'(s): the grade channel is -M g h'(s)
     if grade is not None:
         mgh = mass * G * grade
@@ -132,7 +136,7 @@ def diagnostics(outputs: Mapping[str, np.ndarray], v: np.ndarray, grade: np.ndar
         "power_identity_rms_error_W": _rms(identity),
         "port_power_rms_W": _rms(v * F.port),
     }
-    st = storage(v, altitude, mass)
+    st = storage(v, altitude, mass, mass_factor)
     if st["H"] is not None and v.size > WINDOW + 1:
         measured = window_rate(st["H"], dt)
         model = window_mean(v * F.port)

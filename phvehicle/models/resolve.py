@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from phvehicle.datasets.schema import DataError, Drive
-from phvehicle.models.spec import PAPER_BOUND_MPS2, RESIDUAL_FEATURES, ModelSpec, auto_bound
+from phvehicle.models.spec import PAPER_BOUND_MPS2, RESIDUAL_FEATURES, ModelSpec, auto_bound, mass_factors
 
 SINGLE_SPEED = (1,)
 
@@ -112,6 +112,12 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
     # the bound needs the stage-1 error (`resolve_bound`), the knots the training split (`resolve_knots`)
     left = frozenset({"residual.bound_mps2", "drive.pedal_knots"}) & auto
     out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=left)
+    factors = mass_factors(out)  # a per-gear list must fit the gears just resolved
+    if any(f != 1.0 for f in factors):
+        each = f"{factors[0]:g}" if len(set(factors)) == 1 else ", ".join(
+            f"{f:g} ({'neutral' if g == 0 else f'gear {g}'})" for g, f in zip((0, *out.drive.gears), factors))
+        notes.append(f"mass factor gamma_m = {each}"
+                     + ": eq. (18) divides by M_eff = gamma_m M (docs/equations.md)")
     return Resolution(out, notes, warnings)
 
 

@@ -73,7 +73,39 @@ def parse_bound(bound: str | float) -> float | None:
     return b
 
 
-FLOAT_LISTS = {"drive.pedal_knots": float}  # list keys whose (empty) default does not show the item type
+FLOAT_LISTS = {"drive.pedal_knots": float, "vehicle.mass_factor": float}  # list keys whose default does not show the item type
+SCALAR_LISTS = frozenset({"vehicle.mass_factor"})  # list keys that also take one number (the same for every entry)
+MAX_MASS_FACTOR = 3.0  # gamma_m: Wong's 1.04 + 0.0025 xi^2 reaches 2 only at an overall ratio of 20 (a truck's first gear)
+
+
+def parse_mass_factor(text: str | float) -> tuple[float, ...]:
+    """A `--mass-factor` value: one gamma_m, or comma-separated values per gear number from neutral (0) up."""
+    try:
+        values = tuple(float(x) for x in str(text).split(","))
+    except ValueError:
+        raise SpecError(f"--mass-factor must be a number or comma-separated numbers (neutral first), got {text!r}") from None
+    _check_mass_factor("--mass-factor", values)
+    return values
+
+
+def _check_mass_factor(where: str, values: tuple[float, ...]) -> None:
+    if not values or not all(math.isfinite(x) and 1.0 <= x <= MAX_MASS_FACTOR for x in values):
+        raise SpecError(f"{where} must be one or more numbers in [1, {MAX_MASS_FACTOR:g}] "
+                        f"(M_eff / M: rotating parts add mass), got {list(values)}")
+
+
+def mass_factors(spec: "ModelSpec") -> tuple[float, ...]:
+    """gamma_m per gear center [neutral, *gears] (eq. 18 amended). `mass_factor` holds one value for every
+    gear, or one per gear number from neutral (0) up: [gamma_0, gamma_1, ...]; a SpecError when a gear has none."""
+    f = spec.vehicle.mass_factor
+    gears = spec.drive.gears if spec.drive.enabled else ()
+    if len(f) == 1:
+        return f * (1 + len(gears))
+    if not gears or max(gears) >= len(f):
+        need = f"one per gear from neutral (0) to gear {max(gears)}" if gears else "none without a drive channel's gear"
+        raise SpecError(f"{spec.source}: [vehicle] mass_factor has {len(f)} values (gears 0 to {len(f) - 1}); it takes "
+                        f"one value for every gear, or {need}")
+    return tuple(f[g] for g in (0, *gears))
 
 
 class SpecError(ValueError):
@@ -85,6 +117,9 @@ class VehicleSpec:
     mass_kg: float = 1500.0
     sample_time_s: float = 0.05
     n_h: int = 25
+    # gamma_m of eq. (18) with rotating inertia: M_eff(G) = gamma_m(G) M. One value for every gear, or one per
+    # gear number from neutral up, [gamma_0, gamma_1, ...]; 1.0 is the paper's static mass (docs/equations.md)
+    mass_factor: tuple[float, ...] = (1.0,)
 
 
 @dataclass(frozen=True)
@@ -181,8 +216,11 @@ class ModelSpec:
         """A copy with another vehicle mass (`--mass`)."""
         if not (math.isfinite(mass_kg) and 0 < mass_kg <= MAX_MASS_KG):
             raise SpecError(f"--mass must be in (0, {MAX_MASS_KG:g}] kg, got {mass_kg}")
-        vehicle = VehicleSpec(mass_kg=float(mass_kg), sample_time_s=self.vehicle.sample_time_s, n_h=self.n_h)
-        return _replace(self, vehicle=vehicle)
+        return _replace(self, vehicle=dataclasses.replace(self.vehicle, mass_kg=float(mass_kg)))
+
+    def with_mass_factor(self, factor: str | float) -> "ModelSpec":
+        """A copy with another mass factor gamma_m (`--mass-factor`)."""
+        return _replace(self, vehicle=dataclasses.replace(self.vehicle, mass_factor=parse_mass_factor(factor)))
 
     def with_bound(self, bound: str | float) -> "ModelSpec":
         """A copy with another residual bound (`--residual-bound`): a number in m/s^2 or "auto"."""
@@ -265,6 +303,8 @@ def _build_section(cls: type, section: str, table: dict[str, Any], source: str) 
         known = {f.name for f in fields(cls)}
         if key not in known:
             raise SpecError(f"{source}: unknown key [{section}] {key}; known: {', '.join(sorted(known))}")
+        if f"{section}.{key}" in SCALAR_LISTS and isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = [value]
         values[key] = _coerce(section, key, value, getattr(defaults, key), source)
     return cls(**values)
 
@@ -370,6 +410,9 @@ def _validate_limits(spec: ModelSpec) -> None:
 
     if not (math.isfinite(v.mass_kg) and 0 < v.mass_kg <= MAX_MASS_KG):
         bad("[vehicle] mass_kg", f"finite, > 0 and <= {MAX_MASS_KG:g} kg", v.mass_kg)
+    _check_mass_factor(f"{src}: [vehicle] mass_factor", v.mass_factor)
+    if len(v.mass_factor) > 1 and "drive.gears" not in spec.auto:
+        mass_factors(spec)
     if v.n_h > MAX_N_H:
         bad("[vehicle] n_h", f"<= {MAX_N_H} ({MAX_N_H * v.sample_time_s:g} s of history at 20 Hz)", v.n_h)
     if spec.drive.enabled and any(g > MAX_GEAR for g in spec.drive.gears):

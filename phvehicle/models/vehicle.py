@@ -22,21 +22,22 @@ TARGET = "acc"  # the corrected acceleration a_bar of eq. (34); only the losses 
 SCALE_NAMES = ("v_scale", "trq_scale", "brk_scale", "grade_scale", "alt_scale", "s_a")
 
 
-def momentum_balance(streams: Mapping[str, Any], backbone: Any = None) -> Any:
-    """Eq. (18): a_hat = (-M g h'(s) + F_drive - F_road - F_brake + F_res) / M.
+def momentum_balance(streams: Mapping[str, Any], backbone: Any = None, inverse_mass_factor: Any = None) -> Any:
+    """Eq. (18): a_hat = (-M g h'(s) + F_drive - F_road - F_brake + F_res) / (gamma_m M).
 
     a_hat = sum over the registered channel kinds c of sign_c * streams[c], in the order of eq. (18);
     every stream is already a force divided by M (see `channels`), and a channel that is missing
-    or None is left out. Without the residual this is the structured backbone a_FIR of eq. (21)/(38).
-    Stage 2 passes a frozen, already evaluated backbone as `backbone` (= a_FIR) instead of the
-    backbone channels, which is eq. (43): a_hat = a_FIR + Delta a_res. The streams may be nnodely
-    streams, tensors, arrays or numbers: the fused evaluator folds its linear parts through this
-    same function.
+    or None is left out. The sum is divided by the mass factor gamma_m(G_k) (`inverse_mass_factor` =
+    1 / gamma_m; None is the paper's static mass, gamma_m = 1). Without the residual this is the
+    structured backbone a_FIR of eq. (21)/(38). Stage 2 passes a frozen, already evaluated backbone as
+    `backbone` (= a_FIR) instead of the backbone channels, which is eq. (43): a_hat = a_FIR + Delta a_res.
+    The streams may be nnodely streams, tensors, arrays or numbers: the fused evaluator folds its linear
+    parts through this same function.
     """
     order = [k for k in registry.kinds() if k.backbone]
     if backbone is not None and any(streams.get(k.name) is not None for k in order):
         raise ValueError("momentum_balance: give the backbone channels or a precomputed backbone, not both")
-    signed_terms = [(k.sign, streams.get(k.name)) for k in order] + [(+1, backbone)]
+    signed_terms = [(k.sign, streams.get(k.name)) for k in order]
     signed_terms += [(k.sign, streams.get(k.name)) for k in registry.kinds() if not k.backbone]
     total = None
     for sign, term in signed_terms:
@@ -46,7 +47,11 @@ def momentum_balance(streams: Mapping[str, Any], backbone: Any = None) -> Any:
             total = term if sign > 0 else -term
         else:
             total = total + term if sign > 0 else total - term
-    return total
+    if total is not None and inverse_mass_factor is not None:
+        total = total * inverse_mass_factor
+    if backbone is None:
+        return total
+    return backbone if total is None else backbone + total
 
 
 @dataclass
@@ -117,8 +122,9 @@ def build_vehicle(
     kinds = registry.present(spec)
     built: dict[str, ch.Channel] = {k.name: k.build(ctx) for k in kinds}
     streams = {n: c.stream for n, c in built.items()}
-    a_fir = momentum_balance({k.name: streams[k.name] for k in kinds if k.backbone})
-    a_hat = momentum_balance(streams)
+    inv_m = ch.inverse_mass_factor(ctx)
+    a_fir = momentum_balance({k.name: streams[k.name] for k in kinds if k.backbone}, inverse_mass_factor=inv_m)
+    a_hat = momentum_balance(streams, inverse_mass_factor=inv_m)
 
     m = nn.Modely(visualizer=None, seed=seed, workspace=workspace)
     m.addModel("backbone", [nn.Output("a_fir", a_fir)] + [nn.Output(k.output, streams[k.name]) for k in kinds if k.backbone])

@@ -107,6 +107,7 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
     warnings += _target_warnings(run, drive)
     out = ev.outputs_at(run.model, prep, ends)
     F = forces(out, run.spec.mass)
+    gamma = ev.mass_factor_at(run.model, prep, ends)
     outside = _outside(run, prep, ends)
     warnings += _outside_warning(outside)
     table = pd.DataFrame({
@@ -115,6 +116,7 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
         "acc_corrected": prep.acc_bar[ends],
         "a_hat": out["a_hat"], "a_fir": out["a_fir"],
         **{f"F_{name}_N": f for name, f in F.channels.items()},
+        **({"mass_factor": np.broadcast_to(gamma, len(ends))} if np.any(np.asarray(gamma) != 1.0) else {}),
         "flag_unfitted_gear": flag.astype(int),
         "flag_outside_training_range": outside.astype(int),
     })

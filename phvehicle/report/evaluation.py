@@ -8,6 +8,7 @@ import numpy as np
 
 from phvehicle.datasets.preprocessing import Prepared
 from phvehicle.datasets.windows import contiguous_runs
+from phvehicle.models.channels import inverse_mass_factor_at
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.freerun import free_run
 from phvehicle.models.postprocess import diagnostics, forces
@@ -34,6 +35,13 @@ def longest_run(ends: np.ndarray) -> np.ndarray:
     return np.arange(first, last + 1)
 
 
+def mass_factor_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> np.ndarray | float:
+    """gamma_m(G_k) at the window ends (eq. 18); 1.0 for the paper's static mass."""
+    gear = prep.series().get("gear")
+    inv = inverse_mass_factor_at(vm.spec, np.asarray(gear)[ends] if gear is not None else None, len(ends))
+    return 1.0 if inv is None else 1.0 / inv
+
+
 def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,
                      outputs: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Diagnostics of `postprocess.diagnostics` over all `ends`; the storage-rate comparison and
@@ -42,13 +50,14 @@ def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,
     v = prep.drive.column("vel")
     grade = prep.grade[ends] if prep.grade is not None else None
     values = vm.parameter_values()
-    whole = diagnostics(out, v[ends], grade, None, vm.spec.mass, prep.drive.dt, values, vm.params)
+    gamma = mass_factor_at(vm, prep, ends)
+    whole = diagnostics(out, v[ends], grade, None, vm.spec.mass, prep.drive.dt, values, vm.params, gamma)
     run = longest_run(ends)
     idx = np.searchsorted(ends, run)
     sub = {k: np.asarray(a)[idx] for k, a in out.items()}
     alt = prep.altitude[run] if prep.altitude is not None else None
     local = diagnostics(sub, v[run], grade[idx] if grade is not None else None, alt, vm.spec.mass,
-                        prep.drive.dt, values, vm.params)
+                        prep.drive.dt, values, vm.params, mass_factor_at(vm, prep, run))
     for key in ("storage_rate_vs_port_power_rms_W", "storage_rate_vs_port_power_corr", "energy"):
         whole[key] = local[key]
     whole["energy_stretch_s"] = float(run.size * prep.drive.dt)

@@ -4,7 +4,7 @@ Phi = sum over the backbone channel kinds c of sign_c Phi_c (`registry`): each k
 columns of its parameters, in the graph's order (the gear kernels wd_g<G>, active only in their gear;
 the road terms 1, v~, v~^2; the brake window; in local_window grade mode the altitude-window weights
 and their bias), and a fixed term for a channel without parameters (a profile grade, moved to the
-target side).
+target side). With a mass factor every row is divided by gamma_m(G_k) (eq. 18 amended).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phvehicle.datasets.windows import make_windows
-from phvehicle.models.channels import ParamInfo
+from phvehicle.models.channels import ParamInfo, inverse_mass_factor_at
 from phvehicle.models.registry import kind, present
 from phvehicle.models.spec import ModelSpec
 
@@ -65,4 +65,8 @@ def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[
         if fixed_c is not None:
             fixed = fixed + (fixed_c if k.sign > 0 else -fixed_c)
     phi = np.hstack(cols) if cols else np.zeros((len(ends), 0))
+    gear = series.get("gear")
+    inv = inverse_mass_factor_at(spec, np.asarray(gear)[ends] if gear is not None else None, len(ends))
+    if inv is not None:
+        phi, fixed = phi * inv[:, None], fixed * inv
     return Regression(phi, fixed, blocks)

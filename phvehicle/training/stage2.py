@@ -19,7 +19,8 @@ import numpy as np
 
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.features import FEATURE_INPUT, split_first_layer, stack_first_layer
-from phvehicle.models.frozen import BACKBONE_INPUT, build_frozen
+from phvehicle.models.channels import inverse_mass_factor_at
+from phvehicle.models.frozen import BACKBONE_INPUT, INVERSE_MASS_INPUT, build_frozen
 from phvehicle.models.projected import ProjectedAdam
 from phvehicle.models.vehicle import TARGET, VehicleModel
 from phvehicle.training.config import TrainConfig
@@ -28,20 +29,27 @@ from phvehicle.training.nnfit import History, Progress, load_table, train
 
 @dataclass
 class ResidualSet:
-    """One protocol set as stage 2 reads it, per window: z_k, the frozen a_FIR and the target a_bar."""
+    """One protocol set as stage 2 reads it, per window: z_k, the frozen a_FIR, the target a_bar and, with a
+    mass factor, 1 / gamma_m(G_k) (eq. 18)."""
 
     z: np.ndarray
     a_fir: np.ndarray
     target: np.ndarray
+    inverse_mass_factor: np.ndarray | None = None
 
     def columns(self) -> dict[str, np.ndarray]:
-        return {FEATURE_INPUT: self.z, BACKBONE_INPUT: self.a_fir, TARGET: self.target}
+        out = {FEATURE_INPUT: self.z, BACKBONE_INPUT: self.a_fir, TARGET: self.target}
+        if self.inverse_mass_factor is not None:
+            out[INVERSE_MASS_INPUT] = self.inverse_mass_factor
+        return out
 
 
 def residual_set(vm: VehicleModel, z: np.ndarray, series: Mapping[str, np.ndarray], ends: np.ndarray) -> ResidualSet:
     """The set at `ends`: `z` holds z_k at those ends; a_FIR comes from `vm`'s backbone."""
     a_fir = run_graph(vm, graph_windows(vm, series, ends))["a_fir"]
-    return ResidualSet(z, a_fir, np.asarray(series[TARGET])[ends])
+    gear = series.get("gear")
+    inv = inverse_mass_factor_at(vm.spec, np.asarray(gear)[ends] if gear is not None else None, len(ends))
+    return ResidualSet(z, a_fir, np.asarray(series[TARGET])[ends], inv)
 
 
 def first_layer_layout(vm: VehicleModel) -> dict[str, int]:
