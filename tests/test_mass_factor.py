@@ -38,6 +38,17 @@ def test_mass_factor_forms_round_trip_and_refusals(tmp_path):
             load_spec().with_mass_factor(bad)
 
 
+def test_a_per_gear_factor_on_a_log_without_gears_warns_and_uses_gear_1(short_drive_dir):
+    from phvehicle.datasets.io import load_drive
+    from phvehicle.models.resolve import resolve_spec
+
+    drive = load_drive(short_drive_dir / "drive.csv", {"gear": "none"})
+    res = resolve_spec(load_spec().with_mass_factor("1.02,1.3,1.1"), drive)
+    assert res.spec.drive.gears == (1,) and mass_factors(res.spec) == (1.02, 1.3)
+    assert any("no gear column: gear 1's gamma_m = 1.3 is used throughout" in w for w in res.warnings)
+    assert not any("gamma_m" in w for w in resolve_spec(load_spec().with_mass_factor("1.04"), drive).warnings)
+
+
 def _exact_drive(spec, n: int = 6000, seed: int = 2):
     """Series and a target that obey eq. (18) with `spec`'s mass factor exactly (random backbone values)."""
     vm = build_vehicle(spec, SCALES)

@@ -118,6 +118,9 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
             f"{f:g} ({'neutral' if g == 0 else f'gear {g}'})" for g, f in zip((0, *out.drive.gears), factors))
         notes.append(f"mass factor gamma_m = {each}"
                      + ": eq. (18) divides by M_eff = gamma_m M (docs/equations.md)")
+    if len(spec.vehicle.mass_factor) > 1 and out.drive.enabled and not has_gear:
+        warnings.append(f"a mass factor per gear, but the data have no gear column: gear 1's gamma_m = "
+                        f"{factors[-1]:g} is used throughout (give one value for a single-speed car)")
     return Resolution(out, notes, warnings)
 
 
