@@ -60,7 +60,7 @@ def _exact_drive(spec, n: int = 6000, seed: int = 2):
 
     ends = np.arange(max(vm.windows.values()) + 2, n)
     a = run_graph(vm, graph_windows(vm, series, ends), float64=True)["a_fir"]
-    return series, ends, a, values, vm
+    return series, ends, a, values
 
 
 def test_stage1_recovers_road_load_from_data_with_rotating_inertia():
@@ -72,7 +72,7 @@ def test_stage1_recovers_road_load_from_data_with_rotating_inertia():
 
     raw = {"drive": {"gears": [1, 2, 3]}, "residual": {"enabled": False}, "brake": {"motion_gate": False}}
     truth_spec = spec_from_dict({**raw, "vehicle": {"mass_factor": [1.03, 1.30, 1.12, 1.06]}})
-    series, ends, target, values, vm = _exact_drive(truth_spec)
+    series, ends, target, values = _exact_drive(truth_spec)
     for spec, exact in ((truth_spec, True), (spec_from_dict(raw), False)):
         infos = build_vehicle(spec, SCALES).params
         res = stage1.solve_lsq_blocks(lambda e: backbone_regressors(spec, SCALES, series, e), ends, target,

@@ -103,7 +103,7 @@ def _outputs(impl: str, c: dict) -> dict[str, np.ndarray]:
         a_fir = run_graph(vm, w)["a_fir"]
         tr = build_frozen(vm.spec, SCALES, start, z.shape[1], 7)
         x = {"z": z[:, None, :], BACKBONE_INPUT: a_fir[:, None, None], TARGET: np.zeros((len(z), 1, 1))}
-        inv = inverse_mass_factor_at(vm.spec, c["series"]["gear"][c["ends"]], len(z))
+        inv = inverse_mass_factor_at(vm.spec, c["series"], c["ends"])
         if inv is not None:
             x[INVERSE_MASS_INPUT] = inv[:, None, None]
         return run_graph(tr, x)

@@ -25,7 +25,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
     moving = v >= result.config.min_speed_mps
     ends = valid_ends(seg, result.ends.history, moving)
     out = ev.outputs_at(vm, prep, ends)
-    gamma = np.broadcast_to(ev.mass_factor_at(vm, prep, ends), ends.shape)
+    gamma = ev.mass_factor_at(vm, prep, ends)
     c0 = float(np.ravel(result.values.get("c0", [0.0]))[0])
     ranges = ev.input_ranges(prep, prep.splits.train, vm.input_names)  # as metrics.json's extrapolation guard
     flags = ev.outside_range(prep, ends, ranges, vm.windows)

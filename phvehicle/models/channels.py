@@ -10,7 +10,7 @@ non-negative magnitudes F_road/M and F_brake/M; the grade stream is already -g h
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -110,17 +110,19 @@ def inverse_mass_factors(spec: ModelSpec) -> np.ndarray | None:
     return None if np.all(f == 1.0) else 1.0 / f
 
 
-def inverse_mass_factor_at(spec: ModelSpec, gear: np.ndarray | None, n: int) -> np.ndarray | None:
-    """1 / gamma_m(G_k) for n samples of a gear series (the graph's Rectangular membership: the nearest
-    center); without a gear series the drive is single speed, in gear 1 throughout."""
+def inverse_mass_factor_at(spec: ModelSpec, series: Mapping[str, np.ndarray], ends: np.ndarray) -> np.ndarray | None:
+    """1 / gamma_m(G_k) at the window ends of `series` (its newest gear, by the graph's Rectangular
+    membership: the nearest center); without a gear series the drive is single speed, in gear 1 throughout.
+    None for the paper's static mass."""
     inv = inverse_mass_factors(spec)
     if inv is None:
         return None
+    gear = series.get("gear")
     if gear is None or np.all(inv == inv[0]):
-        return np.full(n, inv[min(1, inv.size - 1)])
+        return np.full(len(ends), inv[min(1, inv.size - 1)])
     c = np.asarray(gear_centers(spec), dtype=np.float64)
     mids = c[:-1] + np.abs(np.diff(c)) / 2
-    return inv[np.searchsorted(mids, np.asarray(gear, dtype=np.float64), side="right")]
+    return inv[np.searchsorted(mids, np.asarray(gear, dtype=np.float64)[ends], side="right")]
 
 
 def drive_channel(ctx: GraphInputs) -> Channel:

@@ -116,7 +116,7 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
         "acc_corrected": prep.acc_bar[ends],
         "a_hat": out["a_hat"], "a_fir": out["a_fir"],
         **{f"F_{name}_N": f for name, f in F.channels.items()},
-        **({"mass_factor": np.broadcast_to(gamma, len(ends))} if np.any(np.asarray(gamma) != 1.0) else {}),
+        **({"mass_factor": gamma} if np.any(gamma != 1.0) else {}),
         "flag_unfitted_gear": flag.astype(int),
         "flag_outside_training_range": outside.astype(int),
     })

@@ -35,11 +35,10 @@ def longest_run(ends: np.ndarray) -> np.ndarray:
     return np.arange(first, last + 1)
 
 
-def mass_factor_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> np.ndarray | float:
-    """gamma_m(G_k) at the window ends (eq. 18); 1.0 for the paper's static mass."""
-    gear = prep.series().get("gear")
-    inv = inverse_mass_factor_at(vm.spec, np.asarray(gear)[ends] if gear is not None else None, len(ends))
-    return 1.0 if inv is None else 1.0 / inv
+def mass_factor_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> np.ndarray:
+    """gamma_m(G_k) at the window ends (eq. 18); ones for the paper's static mass."""
+    inv = inverse_mass_factor_at(vm.spec, prep.series(), ends)
+    return np.ones(len(ends)) if inv is None else 1.0 / inv
 
 
 def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,

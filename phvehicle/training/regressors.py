@@ -65,8 +65,7 @@ def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[
         if fixed_c is not None:
             fixed = fixed + (fixed_c if k.sign > 0 else -fixed_c)
     phi = np.hstack(cols) if cols else np.zeros((len(ends), 0))
-    gear = series.get("gear")
-    inv = inverse_mass_factor_at(spec, np.asarray(gear)[ends] if gear is not None else None, len(ends))
+    inv = inverse_mass_factor_at(spec, series, ends)
     if inv is not None:
         phi, fixed = phi * inv[:, None], fixed * inv
     return Regression(phi, fixed, blocks)

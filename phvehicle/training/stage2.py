@@ -47,9 +47,7 @@ class ResidualSet:
 def residual_set(vm: VehicleModel, z: np.ndarray, series: Mapping[str, np.ndarray], ends: np.ndarray) -> ResidualSet:
     """The set at `ends`: `z` holds z_k at those ends; a_FIR comes from `vm`'s backbone."""
     a_fir = run_graph(vm, graph_windows(vm, series, ends))["a_fir"]
-    gear = series.get("gear")
-    inv = inverse_mass_factor_at(vm.spec, np.asarray(gear)[ends] if gear is not None else None, len(ends))
-    return ResidualSet(z, a_fir, np.asarray(series[TARGET])[ends], inv)
+    return ResidualSet(z, a_fir, np.asarray(series[TARGET])[ends], inverse_mass_factor_at(vm.spec, series, ends))
 
 
 def first_layer_layout(vm: VehicleModel) -> dict[str, int]:
