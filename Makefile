@@ -18,7 +18,7 @@ demo: $(STAMP)
 	$(VENV)/bin/phvehicle fit --out runs/demo --force
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_benchmarks.py
