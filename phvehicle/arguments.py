@@ -25,6 +25,19 @@ def positive_number(text: str) -> float:
     return x
 
 
+def epoch_budget(text: str) -> int:
+    """`--epochs N`, checked after parsing so that a bad value is one line (exit 2) like every bad input."""
+    from phvehicle.training.config import TrainConfig
+
+    try:
+        n = int(str(text).strip())
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"--epochs {text!r}: expected a whole number of epochs >= 1 (the paper's budget is {TrainConfig.max_epochs})")
+    return n
+
+
 def data_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--columns", metavar="MAP", help=(
         "map contract names to your columns, with an optional unit: vel=Speed:kmh,acc=AccX,rpm=Engine Speed,brk=none "
@@ -72,6 +85,10 @@ def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
     p.add_argument("--residual-lr", default=TrainConfig.residual_lr, metavar="paper|auto|LR",
                    help="stage-2 learning rate: the paper's 2e-4 (paper, default), chosen on the monitor segment "
                         "between it and Adam's default 1e-3 (auto: one more epoch selection), or a number")
+    p.add_argument("--epochs", default=str(TrainConfig.max_epochs), metavar="N",
+                   help="stage-2 epoch budget: of the residual's epoch selection and, the same, of the black box, so "
+                        f"the comparison stays fair (default {TrainConfig.max_epochs}, the paper's; the run warns when "
+                        "the selection ends in its last 5 %%)")
     p.add_argument("--brake-mask", choices=["auto", "on", "off"], default=TrainConfig.brake_mask,
                    help="without a brake channel, the robust stage 1 leaves out the windows whose drive command is at "
                         "its floor (accelerator released: where an unlogged friction brake can act): auto (default) "
@@ -104,7 +121,8 @@ def train_config(args: argparse.Namespace) -> Any:
     return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
                        brake_mask=getattr(args, "brake_mask", "auto"), residual_lr=getattr(args, "residual_lr", "paper"),
                        bootstrap_block_m=1000.0 * args.block_km, acc_lag=args.acc_lag, split=getattr(args, "split", "auto"),
-                       acc_frame=getattr(args, "acc_frame", "auto"))
+                       acc_frame=getattr(args, "acc_frame", "auto"), max_epochs=epoch_budget(args.epochs),
+                       blackbox_epochs=epoch_budget(args.epochs))
 
 
 def build_parser() -> argparse.ArgumentParser:

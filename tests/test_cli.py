@@ -103,3 +103,28 @@ def test_profile_grade_model_refuses_benchmark_format(fitted_run, tmp_path, caps
     assert main(["evaluate", str(fitted_run), str(path)]) == 2
     err = capsys.readouterr().err
     assert "alt" in err and "local_window" in err
+
+
+def test_epochs_sets_one_budget_for_the_residual_and_the_black_box(short_drive_dir, tmp_path, capsys):
+    """`fit --epochs N`: the residual's epoch selection and the black box both train N epochs (patience 80
+    cannot stop a run this short), and the run records the budget."""
+    out = tmp_path / "e3"
+    assert main(["fit", str(short_drive_dir / "drive.csv"), "--out", str(out), "--quiet", "--epochs", "3",
+                 "--bootstrap", "0"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["config"]["max_epochs"] == 3 and m["config"]["blackbox_epochs"] == 3
+    assert m["epochs_run_selection"] == 3 and 0 <= m["selected_epoch"] <= 3
+    hist = pd.read_csv(out / "training_history.csv")
+    for stage, epochs in (("select", 3), ("blackbox", 3), ("final", m["selected_epoch"])):
+        assert hist.loc[hist["stage"] == stage, "epoch"].tolist() == list(range(1, epochs + 1)), stage
+
+
+@pytest.mark.parametrize("command", ["fit", "fleet"])
+@pytest.mark.parametrize("value", ["0", "-5", "x", "2.5"])
+def test_bad_epochs_is_one_line_exit_2(command, value, short_drive_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = [command, str(short_drive_dir / ("drive.csv" if command == "fit" else "")), "--out", str(out), "--quiet",
+            "--epochs", value]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("phvehicle: error: --epochs") and len(err.splitlines()) == 1 and not out.exists()

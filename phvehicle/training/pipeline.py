@@ -377,7 +377,7 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
     elif z is not None and selected >= CENSORED_FRACTION * cfg.max_epochs:
         s.warnings.append(f"the residual's epoch selection chose epoch {selected} of its {cfg.max_epochs}: the monitor loss "
                           "was still falling at the end of the budget, so the residual stopped before its monitor "
-                          "optimum (docs/diagnostics.md, selected_epoch)")
+                          "optimum; --epochs sets a longer budget (docs/diagnostics.md, selected_epoch)")
         say(s.warnings[-1])
 
     t0 = time.perf_counter()
