@@ -118,11 +118,12 @@ def run_parser(sub: Any, name: str, summary: str, description: str, data: bool) 
 def train_config(args: argparse.Namespace) -> Any:
     from phvehicle.training.config import TrainConfig
 
+    epochs = epoch_budget(args.epochs)
     return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
                        brake_mask=getattr(args, "brake_mask", "auto"), residual_lr=getattr(args, "residual_lr", "paper"),
                        bootstrap_block_m=1000.0 * args.block_km, acc_lag=args.acc_lag, split=getattr(args, "split", "auto"),
-                       acc_frame=getattr(args, "acc_frame", "auto"), max_epochs=epoch_budget(args.epochs),
-                       blackbox_epochs=epoch_budget(args.epochs))
+                       acc_frame=getattr(args, "acc_frame", "auto"), max_epochs=epochs,
+                       blackbox_epochs=epochs)
 
 
 def build_parser() -> argparse.ArgumentParser:
