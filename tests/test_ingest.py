@@ -293,6 +293,18 @@ def test_one_exact_ratio_is_one_gear() -> None:
         assert np.mean(assign_gears(v, rpm, ratios, np.zeros(v.size)) == 1) == 1.0
 
 
+def test_launch_slip_is_first_gear_at_any_speed() -> None:
+    """A tall first gear (the race car's 314 rpm per m/s) slips at a 3000 rpm launch until 9.6 m/s: first
+    gear all the way while the car accelerates; the same ratio while decelerating is neutral (idle)."""
+    ratios = np.array([313.8, 229.6, 181.0])
+    v = np.linspace(0.6, 14.0, 400)
+    rpm = np.maximum(3000.0, v * ratios[0])
+    launch = assign_gears(v, rpm, ratios, np.full(v.size, 4.0))
+    assert np.all(launch == 1), v[launch != 1]
+    coast = assign_gears(v[v < 4.5], np.full(int(np.sum(v < 4.5)), 1500.0), ratios, np.full(int(np.sum(v < 4.5)), -2.0))
+    assert np.all(coast == 0)
+
+
 def test_declared_gear_none_with_rpm_derives_nothing(tmp_path: Path) -> None:
     frame, _ = sim_with_rpm(3, minutes=3.0)
     path = tmp_path / "d.csv"

@@ -7,9 +7,10 @@ gear, numbered 1, 2, ... from the largest ratio (the lowest gear that occurs; a 
 first gear numbers its lowest gear 1, which only names a drive kernel). Every sample is then assigned:
 
 - the gear whose ratio lies within `MATCH_TOLERANCE` of its own;
-- gear 1 when its ratio lies above first gear's at launch speed while the car accelerates (the clutch
-  slips: the engine turns faster than the wheels allow in first gear, and drives the car); a decelerating
-  car with the engine faster than that is coasting to a stop in neutral (idle speed);
+- gear 1 when its ratio lies above first gear's while the car accelerates (the clutch slips: the engine
+  turns faster than the wheels allow in first gear, and drives the car; a launch lasts until rpm / v has
+  fallen to first gear's ratio, at whatever speed the launch rpm puts it); a decelerating car with the
+  engine faster than that is coasting to a stop in neutral (idle speed);
 - 0 (neutral, clutch open or a shift in progress) otherwise, and at standstill.
 """
 
@@ -20,7 +21,6 @@ import numpy as np
 from .schema import DataError, Drive
 
 MIN_SPEED_MPS = 2.0  # slower samples do not shape the ratio histogram (clutch slip at launch)
-LAUNCH_SPEED_MPS = 8.0  # below this a ratio above first gear's is a slipping clutch in first gear
 BIN_LOG = 0.005  # histogram bin on ln(rpm / v): 0.5 %
 SMOOTH_BINS = 2.0  # Gaussian smoothing of the histogram, in bins (1 % of ratio)
 MIN_SHARE = 0.01  # a peak holds at least this share of the clustered samples
@@ -64,7 +64,7 @@ def assign_gears(v: np.ndarray, rpm: np.ndarray, ratios: np.ndarray, acc: np.nda
     dist = np.abs(x[:, None] - np.log(ratios)[None, :])
     best = np.argmin(dist, axis=1)
     g = np.where(dist[np.arange(x.size), best] <= MATCH_TOLERANCE, best + 1, 0)
-    slipping = (x > np.log(ratios[0]) + MATCH_TOLERANCE) & (v[moving] < LAUNCH_SPEED_MPS) & (acc[moving] > 0.0)
+    slipping = (x > np.log(ratios[0]) + MATCH_TOLERANCE) & (acc[moving] > 0.0)
     g[slipping] = 1
     gear[moving] = g
     return gear
