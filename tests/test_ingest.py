@@ -305,6 +305,24 @@ def test_launch_slip_is_first_gear_at_any_speed() -> None:
     assert np.all(coast == 0)
 
 
+@pytest.mark.parametrize("rate", [25.0, 100.0, 10.0])
+def test_a_resampled_shift_is_never_neutral(tmp_path: Path, rate: float) -> None:
+    """Upshifts in a log at its own rate: the anti-aliasing filter would blend the two gears' rpm into
+    in-between ratios (neutral) around every shift; the ratio of the logged samples is kept instead."""
+    t = np.arange(0.0, 60.0, 1.0 / rate)
+    v = 10.0 + 0.3 * t
+    per = np.where((t % 12.0) < 6.0, 300.0, 200.0)  # a shift every 6 s, between two ratios 50 % apart
+    frame = pd.DataFrame({"clock": t, "speed": v, "cmd": 100.0, "ax": 0.3, "eng": v * per})
+    path = tmp_path / "shifts.csv"
+    frame.to_csv(path, index=False)
+    drive = load_drive(path, parse_column_map("time=clock,vel=speed,trq=cmd,acc=ax,rpm=eng,brk=none,alt=none"))
+    gear = drive.frame["gear"].to_numpy()
+    assert set(np.unique(gear)) == {1, 2}
+    grid = np.arange(gear.size) * drive.dt
+    expected = np.where((grid % 12.0) < 6.0, 1, 2)
+    assert np.sum(gear != expected) <= 10 * (1 + int(20.0 / rate)), np.flatnonzero(gear != expected)
+
+
 def test_declared_gear_none_with_rpm_derives_nothing(tmp_path: Path) -> None:
     frame, _ = sim_with_rpm(3, minutes=3.0)
     path = tmp_path / "d.csv"

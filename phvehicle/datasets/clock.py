@@ -14,6 +14,7 @@ import pandas as pd
 from pandas.tseries.api import guess_datetime_format
 
 from .checks import Rows
+from .gears import RATIO_COLUMN, held_ratio, native_ratio
 from .resample import resample_segment
 from .schema import DT, MAX_RATE_HZ, MIN_RATE_HZ, RATE_TOLERANCE, SAMPLE_RATE_HZ, DataError, first_rows
 
@@ -261,13 +262,17 @@ def _check_rate(median: float, step: np.ndarray, inner: np.ndarray, rows: Rows) 
 def _resample(values: dict[str, np.ndarray], segment: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Each segment onto t0 + k*DT (`resample.resample_segment`); brake and speed stay >= 0."""
     t = values["time"]
+    derive = "rpm" in values and "vel" in values and "gear" not in values  # gears will come from rpm / v
+    if derive:
+        values = {**values, RATIO_COLUMN: native_ratio(values["vel"], values["rpm"])}
     starts = np.flatnonzero(np.concatenate([[True], segment[1:] != segment[:-1]]))
     ends = np.concatenate([starts[1:], [t.size]])
     parts: dict[str, list[np.ndarray]] = {k: [] for k in values}
     segs: list[np.ndarray] = []
     for a, b in zip(starts, ends):
         ts = t[a:b]
-        n, out = resample_segment(ts, {k: v[a:b] for k, v in values.items() if k != "time"}, DT)
+        n, out = resample_segment(ts, {k: v[a:b] for k, v in values.items() if k != "time"}, DT,
+                                  hold=frozenset({"gear", RATIO_COLUMN}))
         out["time"] = ts[0] + DT * np.arange(n)
         for k in values:
             parts[k].append(out[k])
@@ -276,4 +281,6 @@ def _resample(values: dict[str, np.ndarray], segment: np.ndarray) -> tuple[dict[
     for name in ("vel", "brk"):  # the filter's ringing must not create reverse speed or negative braking
         if name in res:
             res[name] = np.maximum(res[name], 0.0)
+    if derive:
+        res["rpm"] = held_ratio(res["vel"], res["rpm"], res.pop(RATIO_COLUMN))
     return res, np.concatenate(segs)

@@ -12,6 +12,9 @@ first gear numbers its lowest gear 1, which only names a drive kernel). Every sa
   fallen to first gear's ratio, at whatever speed the launch rpm puts it); a decelerating car with the
   engine faster than that is coasting to a stop in neutral (idle speed);
 - 0 (neutral, clutch open or a shift in progress) otherwise, and at standstill.
+
+A log resampled onto the 20 Hz grid keeps the ratio of its own samples (`held_ratio`): a filtered rpm
+would pass between two gears' values at every shift and read as neutral there.
 """
 
 from __future__ import annotations
@@ -27,6 +30,24 @@ MIN_SHARE = 0.01  # a peak holds at least this share of the clustered samples
 MIN_SEPARATION_LOG = 0.08  # two gears differ by at least 8 % in ratio (real gearboxes: 15-60 %)
 MATCH_TOLERANCE = 0.05  # |ln(ratio / gear ratio)| accepted for a sample to be in that gear (5 %)
 MIN_CLUSTER_SAMPLES = 200  # fewer moving samples: too little to cluster
+
+
+RATIO_COLUMN = "rpm_per_vel"  # rpm / v of the log's own samples, carried through resampling by hold
+
+
+def native_ratio(v: np.ndarray, rpm: np.ndarray) -> np.ndarray:
+    """rpm / v per logged sample; 0 where the car stands (v <= 0.5 m/s) or the engine is off."""
+    ok = (v > 0.5) & (rpm > 0)
+    return np.where(ok, rpm / np.where(ok, v, 1.0), 0.0)
+
+
+def held_ratio(v: np.ndarray, rpm: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """rpm on the resampled grid from the last logged ratio: v x ratio where the car moved, else rpm itself.
+
+    In an engaged gear this is the engine speed; across a shift it steps from one gear's ratio to the next
+    in one sample, as the logged samples did, instead of the anti-aliasing filter's blend of the two.
+    """
+    return np.where(ratio > 0, v * ratio, rpm)
 
 
 def gear_ratios(ratio: np.ndarray) -> np.ndarray:
