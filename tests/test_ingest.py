@@ -273,6 +273,24 @@ def test_gears_derived_from_rpm(tmp_path: Path, seed: int) -> None:
     assert any("6 gear(s) derived from rpm / vel" in note for note in drive.notes)
 
 
+@pytest.mark.parametrize("seed", [3, 11])
+def test_gears_derived_from_a_5_hz_log_in_whole_km_h(tmp_path: Path, seed: int) -> None:
+    """An OBD-like log: every fourth sample (5 Hz, resampled up to 20 Hz) and speed in whole km/h."""
+    frame, truth = sim_with_rpm(seed)
+    slow = frame.iloc[::4].copy()
+    slow["time"] = np.arange(len(slow)) * 0.2
+    slow["vel"] = np.round(slow["vel"] * 3.6)
+    path = tmp_path / "obd.csv"
+    slow.rename(columns={"vel": "Speed [km/h]", "rpm": "Engine RPM [RPM]"}).to_csv(path, index=False)
+    drive = load_drive(path, parse_column_map("vel=Speed [km/h],rpm=Engine RPM [RPM]"))
+    assert len(drive.gear_ratios) == 6
+    gear = drive.frame["gear"].to_numpy()
+    n = min(gear.size, truth.size)
+    moving = drive.column("vel")[:n] > 1.0
+    accuracy = float(np.mean(gear[:n][moving] == truth[:n][moving]))
+    assert accuracy >= 0.98, accuracy
+
+
 def test_gear_clusters_from_ratios_alone() -> None:
     rng = np.random.default_rng(0)
     true = np.array([300.0, 180.0, 120.0, 90.0])
