@@ -101,3 +101,24 @@ def test_trait_scenarios_static_mass_is_a_counterfactual_that_restores_the_physi
             for a, c in ((-9.0, 2.0), (-11.0, 1.0), (3.0, -10.5), (10.0, -10.0))]
     line = summary(rows)[2]
     assert line.endswith("| 2 of 4 |") and "-1.8 % (-11 to +10)" in line
+
+
+def test_gap_regimes_are_disjoint_and_find_the_shift() -> None:
+    """benchmarks/gap_by_regime.py: every window in exactly one regime; a gear change, then braking, by priority."""
+    from gap_by_regime import regimes, since_shift
+
+    n_h = 5
+    gear = np.array([3] * 20 + [4] * 20)
+    brake = np.zeros(40)
+    brake[30] = 100.0
+    vel = np.full(40, 20.0)
+    vel[8] = 3.0
+    ends = np.arange(n_h - 1, 40)
+    masks = regimes(gear, brake, vel, ends, n_h)
+    stack = np.stack(list(masks.values()))
+    assert np.all(stack.sum(axis=0) == 1)
+    shift = ends[masks["gear change in the history"]]
+    np.testing.assert_array_equal(shift, np.arange(20, 24))
+    np.testing.assert_array_equal(ends[masks["braking in the history"]], np.arange(30, 35))
+    np.testing.assert_array_equal(ends[masks["v < 5 m/s"]], [8])
+    np.testing.assert_array_equal(since_shift(gear, np.array([5, 20, 23, 39])), [10**9, 0, 3, 19])
