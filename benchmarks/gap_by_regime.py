@@ -59,9 +59,8 @@ def table(masks: dict[str, np.ndarray], err: dict[str, np.ndarray]) -> None:
 
 def main() -> None:
     from phvehicle.arguments import build_parser, train_config
-    from phvehicle.cli import _load
+    from phvehicle.cli import _load, fit_spec
     from phvehicle.datasets.embedded import default_drive
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
     from phvehicle.report import evaluation as ev
     from phvehicle.training import pipeline
 
@@ -69,13 +68,7 @@ def main() -> None:
         print(__doc__)
         return
     args = build_parser().parse_args(["fit", *sys.argv[1:]])
-    spec = load_spec(args.model or DEFAULT_SPEC)
-    if args.mass is not None:
-        spec = spec.with_mass(args.mass)
-    if args.residual_bound is not None:
-        spec = spec.with_bound(args.residual_bound)
-    if args.mass_factor is not None:
-        spec = spec.with_mass_factor(args.mass_factor)
+    _, spec = fit_spec(args)
     drive = default_drive() if args.data is None else _load(args)
     result = pipeline.fit(drive, spec, train_config(args), log=lambda m: print(m, file=sys.stderr))
     prep, e = result.prep, result.ends.val

@@ -212,7 +212,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
     import torch
 
     from phvehicle.datasets.embedded import default_drive
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
     from phvehicle.report.fitrun import fit_into_run
     from phvehicle.report.run import check_out_dir
 
@@ -226,14 +225,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         from phvehicle.report.run import RunError
 
         raise RunError(f"{out}: run folder already exists; use --force to replace it")
-    spec_path = args.model or DEFAULT_SPEC
-    spec = load_spec(spec_path)
-    if args.mass is not None:
-        spec = spec.with_mass(args.mass)
-    if args.residual_bound is not None:
-        spec = spec.with_bound(args.residual_bound)
-    if args.mass_factor is not None:
-        spec = spec.with_mass_factor(args.mass_factor)
+    spec_path, spec = fit_spec(args)
     cfg = train_config(args)
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
@@ -250,6 +242,21 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(f"phvehicle: warning: {w}", file=sys.stderr)
     print(out)
     return 0
+
+
+def fit_spec(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(path, spec) that `fit` runs: `--model` or the default, with --mass, --residual-bound, --mass-factor."""
+    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+
+    spec_path = args.model or DEFAULT_SPEC
+    spec = load_spec(spec_path)
+    if args.mass is not None:
+        spec = spec.with_mass(args.mass)
+    if args.residual_bound is not None:
+        spec = spec.with_bound(args.residual_bound)
+    if args.mass_factor is not None:
+        spec = spec.with_mass_factor(args.mass_factor)
+    return spec_path, spec
 
 
 def _fresh_run_dir() -> Path:
