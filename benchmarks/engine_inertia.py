@@ -16,7 +16,6 @@ what a channel fitted jointly with the backbone would give.
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import numpy as np
@@ -33,33 +32,26 @@ def inertia_columns(rpm: np.ndarray, gear: np.ndarray, ends: np.ndarray, gears: 
 def main() -> None:
     from scipy.optimize import nnls
 
-    from phvehicle.datasets.io import load_drive, parse_column_map
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
+    from common import log_setup
+    from gap_by_regime import gear_change_in_history
+
     from phvehicle.training import pipeline
-    from phvehicle.training.config import TrainConfig
     from phvehicle.training.regressors import backbone_regressors
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data")
-    ap.add_argument("--mass", type=float, required=True)
-    ap.add_argument("--columns", required=True)
-    ap.add_argument("--taps", type=int, default=10)
-    args = ap.parse_args()
-    cfg = TrainConfig()
-    drive = load_drive(args.data, parse_column_map(args.columns))
+    args, s, cfg = log_setup(__doc__, lambda ap: ap.add_argument("--taps", type=int, default=10))
+    drive = s.prep.drive
     if drive.gear_source != "rpm":
         raise SystemExit(f"{args.data}: needs gears derived from an rpm column (--columns rpm=...)")
-    s = pipeline._setup(drive, load_spec(DEFAULT_SPEC).with_mass(args.mass), cfg)
     values, _ = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
     series = s.prep.series()
-    rpm = s.prep.drive.frame["rpm"].to_numpy()
+    rpm = drive.frame["rpm"].to_numpy()
     gear = np.rint(np.ravel(series["gear"])).astype(int)
     gears = sorted(drive.gear_ratios)
     sets = {}
     for name in ("train", "val"):
         e = getattr(s.ends, name)
         reg = backbone_regressors(s.spec, s.prep.scales, series, e)
-        shift = np.array([np.unique(gear[max(k - s.spec.n_h + 1, 0): k + 1]).size > 1 for k in e])
+        shift = gear_change_in_history(gear, e, s.spec.n_h)
         sets[name] = (reg.phi @ reg.pack(values) + reg.fixed, s.prep.acc_bar[e],
                       inertia_columns(rpm, gear, e, gears, args.taps, drive.dt), shift)
     a_fir, y, x, _ = sets["train"]

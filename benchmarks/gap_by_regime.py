@@ -19,6 +19,12 @@ SINCE_BINS = (0, 4, 8, 13, 25, 40)  # samples since the last gear change (20 Hz)
 BRAKING = 0.05  # a brake command above 5 % of its 99th percentile brakes (a race car's held 80 kPa does not)
 
 
+def gear_change_in_history(gear: np.ndarray, ends: np.ndarray, n_h: int) -> np.ndarray:
+    """Per end: does its n_h-sample history hold another gear than the newest sample's?"""
+    hist = ends[:, None] - np.arange(n_h)[None, :]
+    return (gear[hist] != gear[ends][:, None]).any(axis=1)
+
+
 def regimes(gear: np.ndarray | None, brake: np.ndarray | None, vel: np.ndarray, ends: np.ndarray,
             n_h: int) -> dict[str, np.ndarray]:
     """Disjoint masks over `ends`, in priority order: gear change in the history, braking, v < 5 m/s, the rest."""
@@ -26,7 +32,7 @@ def regimes(gear: np.ndarray | None, brake: np.ndarray | None, vel: np.ndarray, 
     out: dict[str, np.ndarray] = {}
     left = np.ones(ends.size, dtype=bool)
     if gear is not None:
-        out["gear change in the history"] = (gear[hist] != gear[ends][:, None]).any(axis=1)
+        out["gear change in the history"] = gear_change_in_history(gear, ends, n_h)
     if brake is not None:
         on = brake > BRAKING * np.percentile(brake[ends], 99)
         out["braking in the history"] = on[hist].any(axis=1)

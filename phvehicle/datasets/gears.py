@@ -23,6 +23,7 @@ import numpy as np
 
 from .schema import DataError, Drive
 
+STANDSTILL_MPS = 0.5  # at or below this speed rpm / v means nothing: no gear (0)
 MIN_SPEED_MPS = 2.0  # slower samples do not shape the ratio histogram (clutch slip at launch)
 BIN_LOG = 0.005  # histogram bin on ln(rpm / v): 0.5 %
 SMOOTH_BINS = 2.0  # Gaussian smoothing of the histogram, in bins (1 % of ratio)
@@ -36,8 +37,8 @@ RATIO_COLUMN = "rpm_per_vel"  # rpm / v of the log's own samples, carried throug
 
 
 def native_ratio(v: np.ndarray, rpm: np.ndarray) -> np.ndarray:
-    """rpm / v per logged sample; 0 where the car stands (v <= 0.5 m/s) or the engine is off."""
-    ok = (v > 0.5) & (rpm > 0)
+    """rpm / v per logged sample; 0 where the car stands (v <= STANDSTILL_MPS) or the engine is off."""
+    ok = (v > STANDSTILL_MPS) & (rpm > 0)
     return np.where(ok, rpm / np.where(ok, v, 1.0), 0.0)
 
 
@@ -78,7 +79,7 @@ def gear_ratios(ratio: np.ndarray) -> np.ndarray:
 def assign_gears(v: np.ndarray, rpm: np.ndarray, ratios: np.ndarray, acc: np.ndarray) -> np.ndarray:
     """Per sample: the gear 1..len(ratios) whose ratio matches rpm / v, else 0 (see the module docstring)."""
     gear = np.zeros(v.size, dtype=np.int64)
-    moving = (v > 0.5) & (rpm > 0)
+    moving = (v > STANDSTILL_MPS) & (rpm > 0)
     if not ratios.size or not moving.any():
         return gear
     x = np.log(rpm[moving] / v[moving])
