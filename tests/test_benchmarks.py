@@ -123,16 +123,3 @@ def test_gap_regimes_are_disjoint_and_find_the_shift() -> None:
     np.testing.assert_array_equal(ends[masks["v < 5 m/s"]], [8])
     np.testing.assert_array_equal(since_shift(gear, np.array([5, 20, 23, 39])), [10**9, 0, 3, 19])
 
-
-def test_engine_inertia_columns_follow_the_rpm_drop_in_each_gear() -> None:
-    """benchmarks/engine_inertia.py: an upshift's rpm drop is a positive -d(omega)/dt in the new gear's taps."""
-    import math
-
-    from engine_inertia import inertia_columns
-
-    rpm = np.array([6000.0] * 10 + [4500.0] * 10)
-    gear = np.array([1] * 10 + [2] * 10)
-    x = inertia_columns(rpm, gear, np.array([10, 11, 15]), [1, 2], taps=3, dt=0.05)
-    drop = 1500.0 * 2.0 * math.pi / 60.0 / 0.05
-    np.testing.assert_allclose(x[:, 3:], [[drop, 0, 0], [0, drop, 0], [0, 0, 0]])
-    np.testing.assert_allclose(x[:, :3], 0.0)

@@ -114,3 +114,43 @@ def derive_gears(drive: Drive) -> None:
         f"{', '.join(f'{r:.4g}' for r in ratios)} per m/s); {matched:.1%} of moving samples matched a gear, "
         "the rest are neutral (shifts, open clutch)"
     )
+
+
+def engine_ratios(drive: Drive) -> dict[int, float]:
+    """rpm / v of each gear >= 1: the derived gears' cluster centres, or, for a logged gear column, the
+    median ratio of the gear's moving samples; {} without an rpm and a gear column."""
+    if drive.gear_ratios:
+        return dict(drive.gear_ratios)
+    if not (drive.has("rpm") and drive.has("gear")):
+        return {}
+    v, rpm, gear = drive.column("vel"), drive.column("rpm"), np.rint(drive.column("gear")).astype(np.int64)
+    use = (v > MIN_SPEED_MPS) & (rpm > 0)
+    return {int(g): float(np.median(rpm[use & (gear == g)] / v[use & (gear == g)]))
+            for g in np.unique(gear[use]) if g >= 1}
+
+
+def engine_step(v: np.ndarray, rpm: np.ndarray, gear: np.ndarray, segment: np.ndarray,
+                ratios: dict[int, float], dt: float) -> np.ndarray:
+    """u_k of the engine-inertia channel (docs/equations.md, eq. 29b), in m/s^2.
+
+    At a sample k where gear G_k = g >= 1 engages, coming from another gear or from neutral while the car
+    moves, with the clutch already closed (rpm_k within `MATCH_TOLERANCE` of v_k rho_g, so not a slipping
+    launch): the engine's speed step expressed as road speed through gear g, rpm_{k-1} / rho_g - v_k,
+    times (rho_g / rho_1)^2 / dt (rho_1 the largest ratio); 0 elsewhere. rpm_{k-1} is the engine speed
+    logged just before the clutch closes, after any run-down or blip in neutral, so a misread sample
+    inside one gear (g -> 0 -> g) gives a step near 0.
+    """
+    g = np.rint(np.asarray(gear, dtype=np.float64)).astype(np.int64)
+    rho = np.zeros(max(int(g.max(initial=0)), max(ratios, default=0)) + 1)
+    for gi, r in ratios.items():
+        rho[gi] = r
+    u = np.zeros(len(v))
+    k = np.flatnonzero((g[1:] >= 1) & (g[1:] != g[:-1]) & (segment[1:] == segment[:-1])) + 1
+    rho_k = rho[g[k]]
+    k, rho_k = k[rho_k > 0], rho_k[rho_k > 0]
+    moving = (v[k - 1] > STANDSTILL_MPS) & (v[k] > STANDSTILL_MPS) & (rpm[k] > 0)
+    k, rho_k = k[moving], rho_k[moving]
+    closed = np.abs(np.log(rpm[k] / (rho_k * v[k]))) <= MATCH_TOLERANCE
+    k, rho_k = k[closed], rho_k[closed]
+    u[k] = (rpm[k - 1] / rho_k - v[k]) * (rho_k / rho.max()) ** 2 / dt
+    return u

@@ -12,6 +12,7 @@ import numpy as np
 
 from phvehicle.datasets import derived_acc
 from phvehicle.datasets.accframe import G, AccFrame, decide, estimate_kappa, no_accelerometer, no_altitude, window_residuals
+from phvehicle.datasets.gears import engine_ratios, engine_step
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.datasets.splits import (  # noqa: F401 (re-exported: the split constants and masks live there)
     BENCHMARK_KM, FIT_KM, OFFICIAL_TRAIN_KM, SHORT_DRIVE_KM, SplitRule, Splits, distance_splits,
@@ -19,6 +20,7 @@ from phvehicle.datasets.splits import (  # noqa: F401 (re-exported: the split co
 
 GRID_STEP_M = 2.0  # distance grid of the altitude profile
 REGEN_INPUT = "trq_regen"  # min(trq, 0), the input of the drive's regeneration kernels
+STEP_INPUT = "engine_step"  # the engine's speed step at a gear change, the input of the inertia channel
 MOVING_MPS = 0.5  # samples slower than this do not shape the altitude profile
 WINDOW_SAMPLES = 25
 
@@ -86,6 +88,9 @@ class Prepared:
             out[REGEN_INPUT] = np.minimum(out["trq"], 0.0)
         if d.has("gear"):
             out["gear"] = d.column("gear")
+        ratios = engine_ratios(d)
+        if d.has("rpm") and ratios:  # the engine-inertia channel's input ([inertia]), derived, never logged
+            out[STEP_INPUT] = engine_step(out["vel"], d.column("rpm"), out["gear"], d.column("segment"), ratios, d.dt)
         if self.grade is not None:
             out["grade"] = self.grade
         if d.has_alt_window:

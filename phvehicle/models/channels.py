@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from phvehicle.datasets.preprocessing import REGEN_INPUT
+from phvehicle.datasets.preprocessing import REGEN_INPUT, STEP_INPUT
 from phvehicle.models.nnadapter import nn
 from phvehicle.models.spec import ModelSpec, mass_factors
 
@@ -171,6 +171,22 @@ def _kernels(ctx: GraphInputs, names: list[str]) -> Any:
         return nn.Fir(W=nn.Parameter(name, sw=n_h, values=_init(ctx.init, name, np.zeros((n_h, 1)))))
 
     return kernel
+
+
+def inertia_channel(ctx: GraphInputs) -> Channel:
+    """a_inertia = S u_k + d^T (u_j - u_{j-1})~_k^[n_h - 1] with S >= 0, eq. (29b) divided by M.
+
+    u = engine_step is the engine's speed step at each gear engagement (`gears.engine_step`). The
+    effective kernel on u is signed (the driveline's shuffle spreads the clutch's impulse) but sums to
+    S: every gear change delivers the net impulse M S u_k dt, of the sign of the engine's speed step
+    (the slipping clutch's torque has the sign of its slip), whatever d is."""
+    n_h = ctx.spec.n_h
+    u = ctx.input(STEP_INPUT)
+    net = nn.Parameter("wi_net", values=_init(ctx.init, "wi_net", np.zeros(1)))
+    shape = nn.Parameter("wi", sw=n_h - 1, values=_init(ctx.init, "wi", np.zeros((n_h - 1, 1))))
+    stream = net * u.last() + nn.Fir(W=shape)(u.sw([-(n_h - 1), 0]) - u.sw([-n_h, -1]))
+    params = {"wi_net": ParamInfo((1,), NONNEG, "inertia"), "wi": ParamInfo((n_h - 1, 1), SIGNED, "inertia")}
+    return Channel("inertia", stream, params, (STEP_INPUT,), "engine inertia at gear changes (net impulse >= 0)")
 
 
 def road_channel(ctx: GraphInputs) -> Channel:

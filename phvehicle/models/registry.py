@@ -21,10 +21,10 @@ from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
-from phvehicle.datasets.preprocessing import REGEN_INPUT
+from phvehicle.datasets.preprocessing import REGEN_INPUT, STEP_INPUT
 from phvehicle.models import channels as ch
 from phvehicle.models.inputmaps import motion_gate, pedal_hyperbola, pedal_ramps
-from phvehicle.models.spec import BrakeSpec, DriveSpec, GradeSpec, ModelSpec, ResidualSpec, RoadSpec
+from phvehicle.models.spec import BrakeSpec, DriveSpec, GradeSpec, InertiaSpec, ModelSpec, ResidualSpec, RoadSpec
 
 ROAD_POWER = {"c0": 0, "c1": 1, "c2": 2}
 
@@ -234,6 +234,33 @@ def _drive_quantities(spec, col, scales):
 
 
 # --------------------------------------------------------------------------------------------------
+# inertia: a_inertia = S u_k + d^T (Delta u)~_k^[n_h - 1], S >= 0, eq. (29b)
+
+
+def _inertia_windows(spec: ModelSpec) -> dict[str, int]:
+    return {STEP_INPUT: spec.n_h}
+
+
+def _inertia_regressors(spec, w, scales):
+    u = w[STEP_INPUT][:, :, 0]
+    return [("wi_net", u[:, -1:]), ("wi", u[:, 1:] - u[:, :-1])], None
+
+
+def _inertia_fold(fc: FoldContext) -> Fold:
+    n_h, cols = fc.spec.n_h, np.zeros((fc.n_u, 1))
+    shape = fc.params["wi"].reshape(n_h - 1)
+    cols[fc.rows(STEP_INPUT, 1, 1), 0] += fc.params["wi_net"].reshape(-1)[0]
+    cols[fc.rows(STEP_INPUT, n_h - 1, n_h - 1), 0] += shape
+    cols[fc.rows(STEP_INPUT, n_h, n_h - 1), 0] -= shape
+    return Fold(cols)
+
+
+def _inertia_quantities(spec, col, scales):
+    """S = J_e rho_1^2 / M: the engine's share of the mass in the lowest gear (J_e = S M / rho_1^2)."""
+    return [("engine_inertia_share_g1", col("wi_net")[:, 0], "J_e rho_1^2 / M", 0.0)]
+
+
+# --------------------------------------------------------------------------------------------------
 # road: a_road = c0 + c1 v~ + c2 v~^2 >= 0, eq. (30)
 
 
@@ -317,6 +344,10 @@ for _k in (
     ChannelKind("drive", +1, "a_drive", lambda s: "F_drive", DriveSpec, ch.drive_channel, _drive_columns,
                 regressor_windows=_drive_windows, regressors=_drive_regressors, fold=_drive_fold,
                 quantities=_drive_quantities, energy="drive_supplied", truth="true_F_drive", tex=r"F_\mathrm{drive}", color="tab:purple"),
+    ChannelKind("inertia", +1, "a_inertia", lambda s: "F_inertia", InertiaSpec, ch.inertia_channel,
+                lambda s: {"rpm": "inertia (engine speed at gear changes)", "gear": "inertia"},
+                regressor_windows=_inertia_windows, regressors=_inertia_regressors, fold=_inertia_fold,
+                quantities=_inertia_quantities, energy="inertia_exchanged", tex=r"F_\mathrm{inertia}", color="tab:gray"),
     ChannelKind("road", -1, "a_road", lambda s: "F_road", RoadSpec, ch.road_channel, lambda s: {},
                 dissipative=True, regressor_windows=_road_windows, regressors=_road_regressors, fold=_road_fold,
                 quantities=_road_quantities, energy="road_dissipated", truth="true_F_road", tex=r"F_\mathrm{road}", color="tab:brown"),

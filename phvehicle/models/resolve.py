@@ -1,6 +1,6 @@
 """Resolve a model spec's "auto" keys from the channels a drive actually has.
 
-A key left at "auto" (the default of `[drive|road|brake|grade] enabled`, `[drive] gears`,
+A key left at "auto" (the default of `[drive|inertia|road|brake|grade] enabled`, `[drive] gears`,
 `[grade] mode` and `[residual] features`) is decided here, once, before the graph is built:
 
 - no gear column: one drive kernel (`gears = [1]`, single speed), the gear taken as 1 throughout;
@@ -10,6 +10,8 @@ A key left at "auto" (the default of `[drive|road|brake|grade] enabled`, `[drive
 - `[drive] pedal_map`: ramp kernels on max(T - kappa_j, 0) for a pedal-position command (unit %,
   `pedal_auto`); their knots kappa_j are placed on the training range once the splits exist (`resolve_knots`);
 - `[drive] pedal_power`: with the pedal map on a single drive kernel, a kernel on T v_k / max(v, v_k);
+- `[inertia] enabled`: the engine-inertia channel with an engine-speed column and at least two gears
+  (`inertia_auto`);
 - no brake column: no brake channel (a warning: braking then has no dissipative channel);
 - no altitude: a flat road (a warning: the mean grade of the drive goes into the road load);
 - the residual reads only the features whose columns are present (`gear_onehot` only with gears).
@@ -25,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from phvehicle.datasets.gears import engine_ratios
 from phvehicle.datasets.schema import DataError, Drive
 from phvehicle.models.spec import PAPER_BOUND_MPS2, RESIDUAL_FEATURES, ModelSpec, auto_bound, mass_factors
 
@@ -50,6 +53,7 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
     """Fill every "auto" key of `spec` from the columns of `drive` (explicit keys are kept as given)."""
     auto, notes, warnings = spec.auto, [], []
     drive_t, brake_t, grade_t, road_t, res_t = spec.drive, spec.brake, spec.grade, spec.road, spec.residual
+    inertia_t = spec.inertia
     has_gear = drive.has("gear")
     if "drive.enabled" in auto:
         drive_t = replace(drive_t, enabled=drive.has(spec.drive.input))
@@ -83,6 +87,11 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
             notes.append(f"a pedal command on a single drive kernel: one more kernel on T v_k / max(v, v_k), v_k = "
                          f"{drive_t.pedal_knee_mps:g} m/s (the traction hyperbola of a power-limited drive or of gears "
                          "the log does not show; docs/model.md, [drive] pedal_power)")
+    if "inertia.enabled" in auto:
+        on, why = inertia_auto(drive, drive_t)
+        inertia_t = replace(inertia_t, enabled=on)
+        if why:
+            notes.append(why)
     if "road.enabled" in auto:
         road_t = replace(road_t, enabled=True)
     if "brake.enabled" in auto:
@@ -111,7 +120,7 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
             notes.append(f"residual features follow the data: {', '.join(features)} (no {', '.join(dropped)})")
     # the bound needs the stage-1 error (`resolve_bound`), the knots the training split (`resolve_knots`)
     left = frozenset({"residual.bound_mps2", "drive.pedal_knots"}) & auto
-    out = spec.replace(drive=drive_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=left)
+    out = spec.replace(drive=drive_t, inertia=inertia_t, road=road_t, brake=brake_t, grade=grade_t, residual=res_t, auto=left)
     factors = mass_factors(out)  # a per-gear list must fit the gears just resolved
     if any(f != 1.0 for f in factors):
         each = f"{factors[0]:g}" if len(set(factors)) == 1 else ", ".join(
@@ -122,6 +131,16 @@ def resolve_spec(spec: ModelSpec, drive: Drive) -> Resolution:
         warnings.append(f"a mass factor per gear, but the data have no gear column: gear 1's gamma_m = "
                         f"{factors[-1]:g} is used throughout (give one value for a single-speed car)")
     return Resolution(out, notes, warnings)
+
+
+def inertia_auto(drive: Drive, drive_t: Any) -> tuple[bool, str | None]:
+    """`[inertia] enabled = "auto"`: on when the drive has an engine-speed column and at least two gears whose
+    rpm / v ratios are known (derived or logged gears), so that a gear change steps the engine's speed."""
+    ratios = engine_ratios(drive)
+    if not (drive_t.enabled and drive.has("rpm") and len(ratios) >= 2):
+        return False, None
+    return True, (f"engine speed and {len(ratios)} gears: the engine-inertia channel takes the engine's speed step at "
+                  "each gear change as an input (engine_step, net impulse >= 0; docs/model.md, [inertia])")
 
 
 REGEN_MIN_SHARE = 0.05  # moving samples with a negative command that make regeneration a regime of its own

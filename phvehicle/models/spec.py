@@ -48,7 +48,7 @@ AUTO = "auto"
 # Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
 # Until then they hold the placeholder below, the paper's full model (what `model show` displays).
 AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "drive.regen", "drive.pedal_map", "drive.pedal_knots", "drive.pedal_power",
-                       "road.enabled", "brake.enabled", "grade.enabled", "grade.mode", "residual.features"})
+                       "inertia.enabled", "road.enabled", "brake.enabled", "grade.enabled", "grade.mode", "residual.features"})
 # keys that accept "auto" when written, but whose default is a value (the paper's)
 OPT_IN_AUTO = frozenset({"residual.bound_mps2"})
 # [residual] bound_mps2 = "auto": the paper's B = 0.45 m/s^2 is 4.1 times its structured baseline's error
@@ -145,6 +145,14 @@ class DriveSpec:
 
 
 @dataclass(frozen=True)
+class InertiaSpec:
+    # eq. (29b): the engine's rotating inertia at gear changes, F = M (S u_k + d^T (Delta u)~_k), S >= 0, on the
+    # derived input u = engine_step; "auto" (the default) turns it on with an engine-speed column and at least
+    # two gears (resolve.py); the placeholder is the paper's model, which has no such term
+    enabled: bool = False
+
+
+@dataclass(frozen=True)
 class RoadSpec:
     enabled: bool = True
     terms: tuple[str, ...] = ("c0", "c2")
@@ -181,6 +189,7 @@ class ModelSpec:
 
     vehicle: VehicleSpec = field(default_factory=VehicleSpec)
     drive: DriveSpec = field(default_factory=DriveSpec)
+    inertia: InertiaSpec = field(default_factory=InertiaSpec)
     road: RoadSpec = field(default_factory=RoadSpec)
     brake: BrakeSpec = field(default_factory=BrakeSpec)
     grade: GradeSpec = field(default_factory=GradeSpec)
@@ -244,7 +253,7 @@ class ModelSpec:
         return need
 
 
-_BUILTIN = ("drive", "road", "brake", "grade", "residual")
+_BUILTIN = ("drive", "inertia", "road", "brake", "grade", "residual")
 
 
 def _sections() -> dict[str, type]:

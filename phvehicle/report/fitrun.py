@@ -8,6 +8,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from phvehicle.datasets.gears import engine_ratios
 from phvehicle.datasets.preprocessing import integrate, summary
 from phvehicle.datasets.splits import trip_groups
 from phvehicle.models import export, fused
@@ -34,6 +35,18 @@ def _pedal_names(spec: Any) -> list[str]:
     return out + ([f"wh_g{g}" for g in spec.drive.gears] if spec.drive.pedal_power else [])
 
 
+def engine_inertia_block(v: Any, mass: float, ratios: dict[int, float]) -> dict[str, Any]:
+    """Eq. (29b): S, the effective kernel on engine_step (S on the newest tap plus the first differences of d,
+    oldest first, summing to S) and J_e = S M / rho_1^2, rho_1 the largest ratio in rad/s per m/s (rpm in rev/min)."""
+    s, d = float(np.ravel(v["wi_net"])[0]), np.ravel(v["wi"])
+    kernel = np.concatenate(([0.0], d)) - np.concatenate((d, [0.0]))
+    kernel[-1] += s
+    rho1 = max(ratios.values()) * 2.0 * np.pi / 60.0 if ratios else None
+    return {"share_g1": s, "effective_kernel": kernel.tolist(),
+            "ratio_g1_rpm_per_mps": max(ratios.values()) if ratios else None,
+            "J_e_kgm2_if_rpm_in_rev_per_min": None if rho1 is None else s * mass / rho1 ** 2}
+
+
 def parameters_block(result: FitResult) -> dict[str, Any]:
     """Identified parameters in acceleration units and as coast-down A [N], C [N/(m/s)^2]."""
     v, spec = result.values, result.spec
@@ -54,10 +67,12 @@ def parameters_block(result: FitResult) -> dict[str, Any]:
         out["pedal_knots"] = list(spec.drive.pedal_knots)
         out["pedal_kernels"] = {n: np.ravel(v[n]).tolist() for n in _pedal_names(spec) if n in v}
     out["brake_kernel"] = np.ravel(v["wb"]).tolist() if "wb" in v else None
+    if spec.inertia.enabled and "wi_net" in v:
+        out["engine_inertia"] = engine_inertia_block(v, spec.mass, engine_ratios(result.prep.drive))
     if "wg" in v:
         out["grade_window_weights"] = np.ravel(v["wg"]).tolist()
         out["grade_window_bias"] = float(np.ravel(v["bg"])[0])
-    shown = {"c0", "c1", "c2", "wb", "wg", "bg"} | {f"w{x}_g{g}" for g in spec.drive.gears for x in "dr"} \
+    shown = {"c0", "c1", "c2", "wb", "wg", "bg", "wi_net", "wi"} | {f"w{x}_g{g}" for g in spec.drive.gears for x in "dr"} \
         | set(_pedal_names(spec))
     for name, info in result.model.params.items():  # the backbone parameters of any further channel kind
         if name not in shown and name in v and info.constraint != "zero" and kind(info.channel).backbone:
