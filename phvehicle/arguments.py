@@ -141,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "track (race car, AV-21-like 25 Hz logger)")
     p.add_argument("--seed", type=int, default=7, help="random seed (default 7, the embedded default drive)")
     p.add_argument("--minutes", type=float, default=50.0, help="drive (trip) duration in minutes (default 50)")
+    p.add_argument("--log-rpm", action="store_true",
+                   help="the logger also records engine (motor) speed, as an OBD-II logger does (the track logs it anyway)")
     p.add_argument("--vehicles", type=int, help="fleet: number of vehicles K (varied parameters)")
     p.add_argument("--trips", type=int, help="fleet: trips per vehicle N (varying payload and weather)")
     p.add_argument("--force", action="store_true", help="overwrite an existing drive.csv / truth.json / fleet")

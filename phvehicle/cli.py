@@ -61,7 +61,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return _simulate_fleet(args, out, t0)
     if (out / "drive.csv").exists() and not args.force:
         raise RunError(f"{out / 'drive.csv'}: already exists; use --force to overwrite")
-    sim = simulate(args.seed, args.minutes, args.scenario)
+    sim = simulate(args.seed, args.minutes, args.scenario, log_rpm=args.log_rpm)
     drive, truth = write_simulation(sim, out)
     print(f"wrote {drive} and {truth}: {args.scenario}, {len(sim.frame)} samples, {sim.truth['distance_km']:.2f} km "
           f"in {time.perf_counter() - t0:.1f} s (seed {args.seed})")
@@ -83,7 +83,7 @@ def _simulate_fleet(args: argparse.Namespace, out: Path, t0: float) -> int:
     def bar(items):
         return tqdm(items, total=k * n, desc=f"simulate {args.scenario} fleet", unit="trip", disable=None)
 
-    path = write_fleet(out, args.seed, args.minutes, args.scenario, k, n, progress=bar)
+    path = write_fleet(out, args.seed, args.minutes, args.scenario, k, n, progress=bar, log_rpm=args.log_rpm)
     print(f"wrote {path}: {args.scenario}, {k} vehicle(s) x {n} trip(s) of {args.minutes:g} min "
           f"in {time.perf_counter() - t0:.1f} s (seed {args.seed})")
     return 0

@@ -388,3 +388,26 @@ def test_fleet_trip_is_reproducible_alone() -> None:
     again = {(k, j): sim for k, j, sim in simulate_fleet(5, 1.0, "ev", 2, 2)}
     assert trips[(1, 1)].frame.equals(again[(1, 1)].frame)
     assert not trips[(1, 0)].frame["acc"].equals(trips[(1, 1)].frame["acc"])
+
+
+def test_log_rpm_adds_the_engine_speed_and_leaves_the_drive_unchanged(sim, tmp_path: Path) -> None:
+    """`simulate --log-rpm`: the same drive (every other column identical) with the ECU's engine speed, which in
+    an engaged gear with a closed clutch is v i_G / r (within the speed sensor's and the latency's error), and
+    the file carries it, so `fit` turns the engine-inertia channel on."""
+    from phvehicle.datasets.io import load_drive
+    from phvehicle.models.resolve import resolve_spec
+    from phvehicle.models.spec import load_spec
+
+    with_rpm = simulate(SEED, MINUTES, "sedan", log_rpm=True)
+    pd.testing.assert_frame_equal(with_rpm.frame.drop(columns=["rpm"]), sim.frame)
+    car = with_rpm.truth["car"]
+    f = with_rpm.frame
+    steady = (f.true_gear > 0) & (f.true_gear == f.gear) & (f.vel > 5.0) & (np.abs(f.true_acc) < 0.3)
+    per = np.array([0.0, *car["gear_ratios"]]) * 60.0 / (2.0 * np.pi * car["tyre_radius_m"])
+    ratio = f.rpm[steady] / f.vel[steady] / per[f.gear[steady]]
+    assert steady.sum() > 1000 and abs(float(np.median(ratio)) - 1.0) < 0.02
+    assert "rpm" in with_rpm.truth["logged_channels"]
+    csv, _ = write_simulation(with_rpm, tmp_path)
+    drive = load_drive(csv)
+    assert drive.has("rpm") and drive.has("gear")
+    assert resolve_spec(load_spec(), drive).spec.inertia.enabled

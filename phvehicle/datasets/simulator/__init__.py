@@ -17,7 +17,7 @@ chosen by how a model fares. `off` switches named effects off one at a time, for
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -59,6 +59,21 @@ class Simulation:
     hidden: dict | None = None
 
 
+def with_rpm_logged(vehicle: Vehicle) -> Vehicle:
+    """The vehicle with engine (motor) speed logged too, as an OBD-II logger records it (PID 0x0C) beside the
+    scenario's channels: from the engine ECU, so with the latency of the torque signal; no draw is added, so
+    the seed's drive is unchanged. The track logs it anyway."""
+    if "rpm" in CHANNELS[vehicle.scenario]:
+        return vehicle
+    sens = vehicle.sensors
+    return replace(vehicle, sensors=replace(sens, latency_s=(*sens.latency_s, ("rpm", sens.latency("trq")))))
+
+
+def _logged_channels(vehicle: Vehicle) -> tuple[str, ...]:
+    extra = ("rpm",) if "rpm" in dict(vehicle.sensors.latency_s) and "rpm" not in CHANNELS[vehicle.scenario] else ()
+    return (*CHANNELS[vehicle.scenario], *extra)
+
+
 def simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, off: Iterable[str] = (),
                   meta: dict[str, Any] | None = None, payload_kg: float | None = None) -> Simulation:
     """One trip of a drawn vehicle (`scenarios.draw_vehicle`); `payload_kg` replaces the drawn payload."""
@@ -78,10 +93,11 @@ def simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, of
     p_acc = accessory_power(car, rng, n_steps)
     hist = integrate(car, driver, route, plan, n_steps, shift_durations(car, rng, 4096), wind, p_acc, env.ambient_C)
     hist["p_acc"] = np.asarray(p_acc)
-    logged = log_frame(rng, car, route, hist, sens, CHANNELS[vehicle.scenario])
+    channels = _logged_channels(vehicle)
+    logged = log_frame(rng, car, route, hist, sens, channels)
     frame = logged.frame
     meta = {**meta, "scenario": vehicle.scenario, "minutes": float(minutes), "effects_off": sorted(off),
-            "logged_channels": ["time", "vel", *CHANNELS[vehicle.scenario], "acc"]}
+            "logged_channels": ["time", "vel", *channels, "acc"]}
     if vehicle.scenario == "track":  # the race logger writes absolute Unix time
         meta["time_origin_epoch_s"] = float(np.round(rng.uniform(1.6e9, 1.8e9), 2))
     truth = make_truth(meta, car, driver, env, route, sens, frame, logged, effect_sizes(car, sens, hist, logged))
@@ -91,16 +107,19 @@ def simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, of
 
 
 def simulate(seed: int = 7, minutes: float = 50.0, scenario: str = "sedan",
-             off: Iterable[str] = ()) -> Simulation:
-    """Simulate one drive of one vehicle (sedan, seed 7, 50 minutes is the package's default dataset)."""
+             off: Iterable[str] = (), log_rpm: bool = False) -> Simulation:
+    """Simulate one drive of one vehicle (sedan, seed 7, 50 minutes is the package's default dataset);
+    `log_rpm` logs the engine speed too (`with_rpm_logged`)."""
     off = frozenset(off)
     rng = np.random.default_rng(seed)
     vehicle = draw_vehicle(scenario, rng, off)
+    if log_rpm:
+        vehicle = with_rpm_logged(vehicle)
     return simulate_trip(vehicle, rng, minutes, off, {"seed": int(seed)})
 
 
 def simulate_fleet(seed: int, minutes: float, scenario: str, vehicles: int, trips: int,
-                   off: Iterable[str] = ()) -> Iterable[tuple[int, int, Simulation]]:
+                   off: Iterable[str] = (), log_rpm: bool = False) -> Iterable[tuple[int, int, Simulation]]:
     """K vehicles of a scenario (each drawn from the production tolerances) and N trips each (payload,
     weather, accessory use and route drawn per trip). Vehicle k uses the seed sequence [seed, k], its
     trip j [seed, k, j + 1], so any one trip can be reproduced alone. Yields (k, j, simulation)."""
@@ -109,6 +128,8 @@ def simulate_fleet(seed: int, minutes: float, scenario: str, vehicles: int, trip
     off = frozenset(off)
     for k in range(vehicles):
         vehicle = draw_vehicle(scenario, np.random.default_rng([seed, k]), off)
+        if log_rpm:
+            vehicle = with_rpm_logged(vehicle)
         for j in range(trips):
             meta = {"seed": int(seed), "vehicle": k, "trip": j, "seed_sequence": [int(seed), k, j + 1]}
             yield k, j, simulate_trip(vehicle, np.random.default_rng([seed, k, j + 1]), minutes, off, meta)
@@ -120,11 +141,11 @@ def trip_folder(k: int, j: int) -> str:
 
 
 def write_fleet(out_dir: str | Path, seed: int, minutes: float, scenario: str, vehicles: int, trips: int,
-                progress: Callable[[Iterable], Iterable] | None = None) -> Path:
+                progress: Callable[[Iterable], Iterable] | None = None, log_rpm: bool = False) -> Path:
     """Write the fleet layout: one folder per trip (drive.csv + truth.json, + truth.csv for ev/track) and
     fleet.json listing every vehicle's and every trip's true parameters. Returns fleet.json's path."""
     out = Path(out_dir)
-    runs = simulate_fleet(seed, minutes, scenario, vehicles, trips)
+    runs = simulate_fleet(seed, minutes, scenario, vehicles, trips, log_rpm=log_rpm)
     if progress is not None:
         runs = progress(runs)
     table: dict[int, dict[str, Any]] = {}

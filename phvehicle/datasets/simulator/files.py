@@ -47,7 +47,9 @@ def csv_text(cols: list[tuple[str, np.ndarray]], sep: str = ",", newline: str = 
 
 
 def _benchmark_text(frame: pd.DataFrame) -> str:
-    names = [c for c in COLUMNS if c in frame]
+    """The benchmark CSV: COLUMNS, and with a logged engine speed (`log_rpm`) `rpm` after `gear`."""
+    order = [*COLUMNS[:COLUMNS.index("gear") + 1], "rpm", *COLUMNS[COLUMNS.index("gear") + 1:]]
+    names = [c for c in order if c in frame]
     return csv_text([(c, _fmt(frame[c].to_numpy(), CSV_DECIMALS.get(c, 6))) for c in names])
 
 
@@ -74,7 +76,8 @@ def write_simulation(sim, out_dir: str | Path) -> tuple[Path, Path]:
     else:
         if scenario == "ev":
             f = frame.assign(ambient=sim.truth["environment"]["ambient_C"])
-            text = csv_text(_logger_cols(f, EV_HEADER), sep=";", newline="\r\n")
+            header = EV_HEADER + ((("Motor Speed [rpm]", "rpm", 1.0, 0),) if "rpm" in frame else ())
+            text = csv_text(_logger_cols(f, header), sep=";", newline="\r\n")
             with atomic_open(csv_path, "wb") as fh:
                 fh.write(text.encode("latin-1"))
         else:
