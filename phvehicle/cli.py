@@ -93,7 +93,7 @@ def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_fra
     """The `inspect --json` object."""
     import numpy as np
 
-    from phvehicle.datasets.preprocessing import prepare, summary
+    from phvehicle.datasets.preprocessing import STEP_INPUT, prepare, summary
 
     v = drive.column("vel")
     if not np.any(v > 0):
@@ -114,6 +114,7 @@ def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_fra
         "gear_source": drive.gear_source,
         "acc_source": drive.acc_source,
         "gear_ratios_rpm_per_mps": {str(g): r for g, r in drive.gear_ratios.items()},
+        "engine_steps": int(np.count_nonzero(prep.series().get(STEP_INPUT, ()))),
         "conversions": sorted({c.describe() for c in drive.conversions}),
         "trips": [{"file": t.source, "samples": t.stop - t.start,
                    "segments": int(drive.frame["segment"].iloc[t.start:t.stop].nunique())} for t in drive.trip_list()],
@@ -143,6 +144,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     print(f"  channels {', '.join(info['channels'])}; absent {', '.join(info['absent_columns']) or 'none'}")
     gears = f"gears {info['gears']}" + (" (derived from rpm / vel)" if info["gear_source"] == "rpm" else "")
     print(f"  {gears}, speed {info['speed_range_mps'][0]:.2f}-{info['speed_range_mps'][1]:.2f} m/s")
+    if info["engine_steps"]:
+        print(f"  engine speed: {info['engine_steps']} gear engagements step it (the engine-inertia channel's input)")
     for conversion in info["conversions"]:
         print(f"  unit: {conversion}")
     if info["acc_source"] == "speed":

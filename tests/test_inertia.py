@@ -177,6 +177,19 @@ def test_the_channel_lowers_the_race_cars_backbone_error_at_gear_changes(track_c
     assert with_it < 0.97 * without, (with_it, without)
 
 
+def test_inspect_counts_the_engagements_that_step_the_engine(track_csv, capsys) -> None:
+    from phvehicle.cli import main
+
+    cols = TRACK + ",rpm=engine_speed(rpm)"
+    assert main(["inspect", str(track_csv), "--columns", cols, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["gear_source"] == "rpm" and info["engine_steps"] > 20
+    assert main(["inspect", str(track_csv), "--columns", cols]) == 0
+    assert f"engine speed: {info['engine_steps']} gear engagements" in capsys.readouterr().out
+    assert main(["inspect", str(track_csv), "--columns", TRACK + ",gear=none", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["engine_steps"] == 0
+
+
 def test_an_inertia_run_predicts_and_exports_with_engine_step(track_csv, tmp_path) -> None:
     """fit -> predict -> export: the run stores the channel, predict's forces (F_inertia_N among them) sum to
     M a_hat, and the standalone module takes engine_step as an input and agrees with the run's graph."""
@@ -196,6 +209,11 @@ def test_an_inertia_run_predicts_and_exports_with_engine_step(track_csv, tmp_pat
     block = metrics["parameters"]["engine_inertia"]
     assert abs(sum(block["effective_kernel"]) - block["share_g1"]) < 1e-9 and block["share_g1"] > 0.0
     assert block["J_e_kgm2_if_rpm_in_rev_per_min"] > 0.0
+    assert f"{block['J_e_kgm2_if_rpm_in_rev_per_min']:.4f} (S = {block['share_g1']:.4f})" in (run / "report.md").read_text()
+    from phvehicle.fleet.rows import vehicle_row
+
+    row = vehicle_row("track", [], metrics)  # the fleet table's row of this run
+    assert row["engine_inertia_J_e_kgm2"] == block["J_e_kgm2_if_rpm_in_rev_per_min"]
     out = tmp_path / "pred.csv"
     assert main(["predict", str(run), str(track_csv), "--columns", cols, "--out", str(out)]) == 0
     p = pd.read_csv(out)

@@ -26,6 +26,9 @@ def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any])
         row[f"drive_gain_g{gear}"] = float(np.sum(kernel)) / scales["trq_scale"]
     for gear, kernel in (p.get("regen_kernels") or {}).items():  # on a negative command: sum w_d + sum w_r
         row[f"regen_gain_g{gear}"] = float(np.sum(drive[gear]) + np.sum(kernel)) / scales["trq_scale"]
+    if p.get("engine_inertia"):  # eq. (29b), a vehicle whose log has the engine speed
+        row["engine_inertia_share_g1"] = p["engine_inertia"]["share_g1"]
+        row["engine_inertia_J_e_kgm2"] = p["engine_inertia"]["J_e_kgm2_if_rpm_in_rev_per_min"]
     row.update({"rmse_proposed": r.get("proposed"), "rmse_structured_fir": r.get("structured_fir"),
                 "rmse_blackbox": r.get("blackbox")})
     row["b_star"] = metrics["bias"]["b_star"]

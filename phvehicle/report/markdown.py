@@ -130,6 +130,11 @@ def render_report(m: Mapping[str, Any], figures: Mapping[str, str]) -> str:
         f"| c0 [m/s^2] | {_f(p.get('c0'), '.5f')} | |",
         f"| c2 [m/s^2] | {_f(p.get('c2'), '.5f')} | |",
     ]
+    ei = p.get("engine_inertia")
+    if ei:
+        lines.append(f"| engine inertia J_e = S M / rho_1^2 [kg m^2] (eq. 29b; rpm in rev/min) | "
+                     f"{_f(ei.get('J_e_kgm2_if_rpm_in_rev_per_min'), '.4f')} (S = {_f(ei.get('share_g1'), '.4f')}) | "
+                     "an upper reading: the net impulse at gear changes also takes other errors locked to an engagement |")
     if truth:
         lines.append(f"| A relative error vs truth | {_f(truth.get('road_load_A_rel_error'), '+.3f')} | |")
         lines.append(f"| C relative error vs truth | {_f(truth.get('road_load_C_rel_error'), '+.3f')} | |")
