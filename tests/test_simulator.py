@@ -411,3 +411,21 @@ def test_log_rpm_adds_the_engine_speed_and_leaves_the_drive_unchanged(sim, tmp_p
     drive = load_drive(csv)
     assert drive.has("rpm") and drive.has("gear")
     assert resolve_spec(load_spec(), drive).spec.inertia.enabled
+
+
+def test_a_fleet_logs_rpm_when_asked(tmp_path: Path, capsys) -> None:
+    """`phvehicle simulate --vehicles K --trips N --log-rpm`: every trip's file has the engine speed, and the
+    trip is the one a fleet without it draws."""
+    from phvehicle.cli import main
+
+    assert main(["simulate", "--out", str(tmp_path / "a"), "--vehicles", "2", "--trips", "1", "--minutes", "1",
+                 "--seed", "3", "--log-rpm"]) == 0
+    assert main(["simulate", "--out", str(tmp_path / "b"), "--vehicles", "2", "--trips", "1", "--minutes", "1",
+                 "--seed", "3"]) == 0
+    capsys.readouterr()
+    for k in (0, 1):
+        a = pd.read_csv(tmp_path / "a" / f"vehicle-{k:02d}" / "trip-000" / "drive.csv")
+        b = pd.read_csv(tmp_path / "b" / f"vehicle-{k:02d}" / "trip-000" / "drive.csv")
+        assert "rpm" in a.columns and "rpm" not in b.columns
+        pd.testing.assert_frame_equal(a.drop(columns=["rpm"]), b)
+        assert a.rpm.min() > 0.0
