@@ -93,7 +93,7 @@ def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_fra
     """The `inspect --json` object."""
     import numpy as np
 
-    from phvehicle.datasets.preprocessing import STEP_INPUT, prepare, summary
+    from phvehicle.datasets.preprocessing import prepare, summary
 
     v = drive.column("vel")
     if not np.any(v > 0):
@@ -114,7 +114,7 @@ def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_fra
         "gear_source": drive.gear_source,
         "acc_source": drive.acc_source,
         "gear_ratios_rpm_per_mps": {str(g): r for g, r in drive.gear_ratios.items()},
-        "engine_steps": int(np.count_nonzero(prep.series().get(STEP_INPUT, ()))),
+        "engine_steps": 0 if prep.engine_step is None else int(np.count_nonzero(prep.engine_step)),
         "conversions": sorted({c.describe() for c in drive.conversions}),
         "trips": [{"file": t.source, "samples": t.stop - t.start,
                    "segments": int(drive.frame["segment"].iloc[t.start:t.stop].nunique())} for t in drive.trip_list()],

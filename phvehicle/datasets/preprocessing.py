@@ -76,6 +76,7 @@ class Prepared:
     warnings: list[str] = field(default_factory=list)
     trip_bias: list[TripBias] = field(default_factory=list)  # one per trip; empty when b* was given
     acc_frame: AccFrame | None = None
+    engine_step: np.ndarray | None = None  # the inertia channel's input (`gears.engine_step`); None without rpm ratios
 
     def series(self) -> dict[str, np.ndarray]:
         """The per-sample signals by graph input name (raw physical units; the graph normalises)."""
@@ -88,9 +89,8 @@ class Prepared:
             out[REGEN_INPUT] = np.minimum(out["trq"], 0.0)
         if d.has("gear"):
             out["gear"] = d.column("gear")
-        ratios = engine_ratios(d)
-        if d.has("rpm") and ratios:  # the engine-inertia channel's input ([inertia]), derived, never logged
-            out[STEP_INPUT] = engine_step(out["vel"], d.column("rpm"), out["gear"], d.column("segment"), ratios, d.dt)
+        if self.engine_step is not None:  # the engine-inertia channel's input ([inertia]), derived, never logged
+            out[STEP_INPUT] = self.engine_step
         if self.grade is not None:
             out["grade"] = self.grade
         if d.has_alt_window:
@@ -324,12 +324,21 @@ def prepare(drive: Drive, smoothing_m: float = 150.0, b_star: float | None = Non
         drive=drive, s=s, grade=grade, altitude=altitude, acc_bar=acc_bar, splits=splits,
         bias=bias,
         window_inconsistency=window_inconsistency(acc_bar, v, seg, dt), warnings=warnings,
-        trip_bias=trips, acc_frame=frame,
+        trip_bias=trips, acc_frame=frame, engine_step=_engine_step(drive),
     )
     if frame.decision != "kinematic" or frame.bounded:
         warnings.append(f"accelerometer frame: {frame.describe()}")
     prepared.scales = normalisation(drive, grade, acc_bar, splits.train, warnings)
     return prepared
+
+
+def _engine_step(drive: Drive) -> np.ndarray | None:
+    """`gears.engine_step` of a drive with an engine speed and known gear ratios, else None."""
+    ratios = engine_ratios(drive)
+    if not (drive.has("rpm") and ratios):
+        return None
+    return engine_step(drive.column("vel"), drive.column("rpm"), drive.column("gear"), drive.column("segment"),
+                       ratios, drive.dt)
 
 
 def _no_bias(a: np.ndarray, drive: Drive, train: np.ndarray) -> tuple[list[TripBias], np.ndarray, float]:

@@ -66,12 +66,8 @@ def with_rpm_logged(vehicle: Vehicle) -> Vehicle:
     if "rpm" in CHANNELS[vehicle.scenario]:
         return vehicle
     sens = vehicle.sensors
-    return replace(vehicle, sensors=replace(sens, latency_s=(*sens.latency_s, ("rpm", sens.latency("trq")))))
-
-
-def _logged_channels(vehicle: Vehicle) -> tuple[str, ...]:
-    extra = ("rpm",) if "rpm" in dict(vehicle.sensors.latency_s) and "rpm" not in CHANNELS[vehicle.scenario] else ()
-    return (*CHANNELS[vehicle.scenario], *extra)
+    return replace(vehicle, sensors=replace(sens, latency_s=(*sens.latency_s, ("rpm", sens.latency("trq"))),
+                                            extra_channels=(*sens.extra_channels, "rpm")))
 
 
 def simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, off: Iterable[str] = (),
@@ -93,7 +89,7 @@ def simulate_trip(vehicle: Vehicle, rng: np.random.Generator, minutes: float, of
     p_acc = accessory_power(car, rng, n_steps)
     hist = integrate(car, driver, route, plan, n_steps, shift_durations(car, rng, 4096), wind, p_acc, env.ambient_C)
     hist["p_acc"] = np.asarray(p_acc)
-    channels = _logged_channels(vehicle)
+    channels = (*CHANNELS[vehicle.scenario], *sens.extra_channels)
     logged = log_frame(rng, car, route, hist, sens, channels)
     frame = logged.frame
     meta = {**meta, "scenario": vehicle.scenario, "minutes": float(minutes), "effects_off": sorted(off),

@@ -173,6 +173,7 @@ class Sensors:
     brake_quantum: float
     latency_s: tuple[tuple[str, float], ...]  # per logged channel (CAN / sensor delay)
     truth_filter_sigma_s: float  # the zero-phase filter of the true_* columns only
+    extra_channels: tuple[str, ...] = ()  # logged beside the scenario's own (`simulate(log_rpm=True)`: "rpm")
 
     @property
     def accel_noise_std_mps2(self) -> float:
