@@ -177,18 +177,15 @@ def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join(lines)
 
 
-def log_setup(doc: str, options: Any = None) -> tuple[Any, Any, Any]:
+def log_setup(doc: str) -> tuple[Any, Any, Any]:
     """The command line `DATA --mass M [--columns MAP]` of the single-log experiments and `phvehicle fit`'s
-    step 1 on it (resolved spec, prepared drive, protocol windows): (args, setup, TrainConfig).
-    `options(parser)` adds an experiment's own arguments."""
+    step 1 on it (resolved spec, prepared drive, protocol windows): (args, setup, TrainConfig)."""
     import argparse
 
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("data")
     ap.add_argument("--mass", type=float, required=True)
     ap.add_argument("--columns", default=None)
-    if options is not None:
-        options(ap)
     args = ap.parse_args()
 
     from phvehicle.datasets.io import load_drive, parse_column_map
