@@ -71,10 +71,18 @@ def test_fit_without_spec_on_a_log_without_gear_and_brake(short_drive_dir, tmp_p
     frame = pd.read_csv(short_drive_dir / "drive.csv")
     frame.drop(columns=[c for c in frame.columns if c.lower() in ("gear", "brk")]).to_csv(csv, index=False)
     out = tmp_path / "run"
-    assert main(["fit", str(csv), "--columns", "gear=none,brk=none", "--out", str(out), "--quiet", "--no-blackbox"]) == 0
+    assert main(["fit", str(csv), "--columns", "gear=none,brk=none", "--out", str(out), "--quiet", "--no-blackbox",
+                 "--bootstrap", "0"]) == 0
     m = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     assert list(m["parameters"]["drive_kernels"]) == ["1"] and m["parameters"]["brake_kernel"] is None
     assert any("single-speed" in n for n in m["notes"]) and any("no brake column" in w for w in m["warnings"])
+    # one kernel and no neutral: a command offset moves A, so A and c0 are flagged wherever flags are read
+    assert m["parameters"]["road_load_A_identified"] is False
+    # (without a bootstrap, so the flags are the confound's alone)
+    confound = "road load A not identified: " + m["parameters"]["road_load_A_confound"]["reason"]
+    assert m["uncertainty"]["not_identified"] == {"road_load_A_N": confound, "c0": confound}
+    assert m["warnings"].count(confound) == 1
+    assert "(not identified: confounded with a command offset" in (out / "report.md").read_text(encoding="utf-8")
     spec = load_spec(out / "model" / "spec.toml")
     assert spec.resolved and spec.drive.gears == (1,) and not spec.brake.enabled and spec.residual.bound_mps2 == 0.45
     x = m["extrapolation"]

@@ -62,8 +62,6 @@ def _uncertainties(metrics: dict[str, Any]) -> dict[str, Any]:
         out.update({f"{name}_between_se": iv.get("se"), f"{name}_between_lo": iv.get("lo"),
                     f"{name}_between_hi": iv.get("hi")})
     flagged = set(block.get("not_identified") or {})
-    if metrics["parameters"].get("road_load_A_identified") is False:  # the command-offset confound
-        flagged.add("road_load_A_N")
     if "intervals" in block or flagged:
         out["not_identified"] = " ".join(sorted(flagged))
     return out

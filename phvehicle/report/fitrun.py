@@ -102,15 +102,31 @@ def stage1_block(result: FitResult) -> dict[str, Any] | None:
     return out
 
 
-def uncertainty_block(result: FitResult) -> dict[str, Any]:
-    """Block-bootstrap intervals, 'not identified' flags with reasons, and the excitation beside them."""
+def confound_warning(params: dict[str, Any]) -> str | None:
+    """The warning of a road load A that a command offset can move (parameters_block's confound), else None."""
+    if params["road_load_A_identified"] is not False:
+        return None
+    return "road load A not identified: " + params["road_load_A_confound"]["reason"]
+
+
+def uncertainty_block(result: FitResult, params: dict[str, Any]) -> dict[str, Any]:
+    """Block-bootstrap intervals, 'not identified' flags with reasons, and the excitation beside them.
+
+    A and c0 are also flagged when a command offset can move them (`confound_warning`): their interval
+    is the sampling spread only, and an offset shifts both out of it."""
     u = result.uncertainty
+    flags = dict(u.flags) if u is not None else {}
+    confound = confound_warning(params)
+    if confound is not None:
+        for key in ("road_load_A_N", "c0"):
+            flags.setdefault(key, confound)
     if u is None:
         why = ("switched off (bootstrap_replicates = 0)" if result.config.bootstrap_replicates == 0
                else "not computed for --stage1 gradient")
-        return {"note": f"block bootstrap {why}", "stage2_residual": "no interval"}
+        return {"note": f"block bootstrap {why}", "stage2_residual": "no interval"} | (
+            {"not_identified": flags} if flags else {})
     return {"method": u.method, "intervals": {k: iv.to_dict() for k, iv in u.intervals.items()},
-            "not_identified": dict(u.flags), "width_fraction": WIDTH_FRACTION, "excitation": u.excitation,
+            "not_identified": flags, "width_fraction": WIDTH_FRACTION, "excitation": u.excitation,
             "stage2_residual": u.method["stage2_residual"],
             "between_trips": {k: iv.to_dict() for k, iv in u.between_trips.items()}}
 
@@ -190,16 +206,17 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
 
     t0 = time.perf_counter()
     figures = _figures(result, paths, out_all, a_bb_all, v_free)
-    unc = uncertainty_block(result)
+    params = parameters_block(result)
+    unc = uncertainty_block(result, params)
     point = point_from_metrics(paths.root.name, {"uncertainty": unc, "truth": truth})
     if point is not None:
         figures["road_load"] = write_road_load([point], paths.figures / "road_load.png")
     _write_history(result, paths)
     t_report = time.perf_counter() - t0
 
-    params = parameters_block(result)
-    if params["road_load_A_identified"] is False:
-        warnings.append("road load A not identified: " + params["road_load_A_confound"]["reason"])
+    confound = confound_warning(params)
+    if confound is not None:
+        warnings.append(confound)
     timings = dict(result.timings)
     timings.update({"evaluation": t_eval, "export": t_export, "figures": t_report})
     metrics: dict[str, Any] = {

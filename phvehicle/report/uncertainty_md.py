@@ -44,7 +44,7 @@ def uncertainty_section(m: Mapping[str, Any]) -> list[str]:
                      f"{iv['unit']} | {ok} |")
     lines += between_trips_lines(u)
     lines += ["", f"Not identified: a 95 % interval wider than {u['width_fraction']:.0%} of the value, or reaching "
-              "the parameter's bound (docs/uncertainty.md in the phvehicle sources)."]
+              "the parameter's bound, or (A and c0) movable by an offset of the command (docs/uncertainty.md in the phvehicle sources)."]
     lines += [""] + ([f"- {r}" for r in flags.values()] if flags else ["- every parameter above is identified"])
     lines += excitation_lines(u.get("excitation") or {})
     return lines
