@@ -292,3 +292,20 @@ def test_between_trip_intervals_need_ten_training_trips(files: int):
     lines = between_trips_lines(u)
     assert f"{trained} training trips" in lines[1]
     assert any(line.startswith("| road load A = M c0 |") for line in lines)
+
+
+def test_a_reason_shared_by_two_flags_is_listed_once():
+    """A and c0 flagged by the command-offset confound carry one sentence: both rows say no, the list says it once."""
+    from phvehicle.report.uncertainty_md import uncertainty_section
+
+    iv = {"value": 150.0, "se": 5.0, "lo": 140.0, "hi": 160.0, "unit": "N"}
+    why = "road load A not identified: one drive kernel and 0 moving windows in neutral"
+    m = {"uncertainty": {"method": {"replicates": 200, "block_m": 1000.0, "cells": 20, "cell_m": 200.0, "seed": 7},
+                         "intervals": {"road_load_A_N": iv, "c0": dict(iv, value=0.1, lo=0.09, hi=0.11, unit="m/s^2"),
+                                       "road_load_C_N_per_mps2": dict(iv, value=0.4, lo=0.38, hi=0.42, unit="N/(m/s)^2")},
+                         "not_identified": {"road_load_A_N": why, "c0": why}, "width_fraction": 0.5}}
+    lines = uncertainty_section(m)
+    rows = {line.split(" | ")[0]: line for line in lines if line.startswith("| ")}
+    assert rows["| road load A = M c0"].endswith("| **no** |") and rows["| c0"].endswith("| **no** |")
+    assert rows["| road load C = M c2 / v_scale^2"].endswith("| yes |")
+    assert lines.count(f"- {why}") == 1

@@ -45,7 +45,8 @@ def uncertainty_section(m: Mapping[str, Any]) -> list[str]:
     lines += between_trips_lines(u)
     lines += ["", f"Not identified: a 95 % interval wider than {u['width_fraction']:.0%} of the value, or reaching "
               "the parameter's bound, or (A and c0) movable by an offset of the command (docs/uncertainty.md in the phvehicle sources)."]
-    lines += [""] + ([f"- {r}" for r in flags.values()] if flags else ["- every parameter above is identified"])
+    reasons = list(dict.fromkeys(flags.values()))  # A and c0 share the command-offset sentence: listed once
+    lines += [""] + ([f"- {r}" for r in reasons] if reasons else ["- every parameter above is identified"])
     lines += excitation_lines(u.get("excitation") or {})
     return lines
 
