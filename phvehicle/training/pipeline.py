@@ -39,6 +39,9 @@ Log = Callable[[str], None]
 # A selected epoch in the last 5 % of the budget: the monitor loss was still falling when the budget ended
 # (the paper's patience of 80 never had a chance to fire), so the residual is cut short, not converged.
 CENSORED_FRACTION = 0.95
+# A selected epoch in the first 5 % of the budget at the paper's rate: the monitor loss rose after it and stayed
+# above it for the whole patience, which a rate too slow to cross the first rise also gives.
+EARLY_FRACTION = 0.05
 
 
 @dataclass
@@ -287,6 +290,17 @@ def _select(spec: ModelSpec, prep: Prepared, ends: Ends, series: dict[str, np.nd
     return h_select, stage2.select_epoch(h_select, epoch0), epoch0
 
 
+def early_selection_warning(selected: int, max_epochs: int, residual_lr: str) -> str | None:
+    """The warning of a residual selected within the first EARLY_FRACTION of its budget at the paper's rate (None
+    otherwise): `--residual-lr auto` also runs the selection at Adam's default rate, on the monitor alone."""
+    if residual_lr != "paper" or not 0 < selected <= EARLY_FRACTION * max_epochs:
+        return None
+    return (f"the residual's epoch selection chose epoch {selected} of {max_epochs} at the paper's rate: the monitor "
+            "loss rose after it and did not return below it within the patience; --residual-lr auto also runs the "
+            f"selection at Adam's default {ADAM_DEFAULT_LR:g} and keeps the rate with the lower monitor loss "
+            "(docs/equations.md, Section 4 protocol)")
+
+
 def _choose_residual(spec: ModelSpec, bounds: tuple[float, ...], cfg: TrainConfig, prep: Prepared, ends: Ends,
                      series: dict[str, np.ndarray], values_fit: dict[str, np.ndarray], z: FeatureMap,
                      progress: Progress | None) -> tuple[ModelSpec, TrainConfig, tuple[History, int, float], list[str], list[dict]]:
@@ -379,6 +393,10 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
                           "was still falling at the end of the budget, so the residual stopped before its monitor "
                           "optimum; --epochs sets a longer budget (docs/diagnostics.md, selected_epoch)")
         say(s.warnings[-1])
+    early = early_selection_warning(selected, cfg.max_epochs, cfg.residual_lr)
+    if early is not None:
+        s.warnings.append(early)
+        say(early)
 
     t0 = time.perf_counter()
     h_final = History()
