@@ -288,12 +288,14 @@ def test_parallel_and_sequential_protocols_are_identical(tmp_path):
 
 def test_an_early_selection_at_the_paper_rate_points_at_residual_lr_auto():
     """Epochs 1-9 of 180 at the paper's rate warn; a later epoch, a rejected residual (0), a smaller share of a
-    longer budget and a rate the user chose do not."""
-    from phvehicle.training.pipeline import early_selection_warning
+    longer budget and a rate the user chose do not; epoch 171-180 of 180 warns of the budget instead."""
+    from phvehicle.training.pipeline import selection_warning
 
-    text = early_selection_warning(4, 180, "paper")
+    text = selection_warning(4, 180, "paper")
     assert text is not None and "epoch 4 of 180" in text and "--residual-lr auto" in text
-    assert early_selection_warning(9, 180, "paper") is not None and early_selection_warning(10, 180, "paper") is None
-    assert early_selection_warning(0, 180, "paper") is None
-    assert early_selection_warning(9, 540, "paper") is not None and early_selection_warning(28, 540, "paper") is None
-    assert early_selection_warning(4, 180, "auto") is None and early_selection_warning(4, 180, "0.001") is None
+    assert selection_warning(9, 180, "paper") is not None and selection_warning(10, 180, "paper") is None
+    assert selection_warning(0, 180, "paper") is None
+    assert selection_warning(9, 540, "paper") is not None and selection_warning(28, 540, "paper") is None
+    assert selection_warning(4, 180, "auto") is None and selection_warning(4, 180, "0.001") is None
+    for rate in ("paper", "auto"):
+        assert "still falling" in selection_warning(171, 180, rate) and selection_warning(170, 180, rate) is None

@@ -109,14 +109,13 @@ def confound_warning(params: dict[str, Any]) -> str | None:
     return "road load A not identified: " + params["road_load_A_confound"]["reason"]
 
 
-def uncertainty_block(result: FitResult, params: dict[str, Any]) -> dict[str, Any]:
+def uncertainty_block(result: FitResult, confound: str | None) -> dict[str, Any]:
     """Block-bootstrap intervals, 'not identified' flags with reasons, and the excitation beside them.
 
-    A and c0 are also flagged when a command offset can move them (`confound_warning`): their interval
-    is the sampling spread only, and an offset shifts both out of it."""
+    A and c0 are also flagged, with `confound` (`confound_warning`), when a command offset can move them:
+    their interval is the sampling spread only, and an offset shifts both out of it."""
     u = result.uncertainty
     flags = dict(u.flags) if u is not None else {}
-    confound = confound_warning(params)
     if confound is not None:
         for key in ("road_load_A_N", "c0"):
             flags.setdefault(key, confound)
@@ -207,14 +206,14 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     t0 = time.perf_counter()
     figures = _figures(result, paths, out_all, a_bb_all, v_free)
     params = parameters_block(result)
-    unc = uncertainty_block(result, params)
+    confound = confound_warning(params)
+    unc = uncertainty_block(result, confound)
     point = point_from_metrics(paths.root.name, {"uncertainty": unc, "truth": truth})
     if point is not None:
         figures["road_load"] = write_road_load([point], paths.figures / "road_load.png")
     _write_history(result, paths)
     t_report = time.perf_counter() - t0
 
-    confound = confound_warning(params)
     if confound is not None:
         warnings.append(confound)
     timings = dict(result.timings)

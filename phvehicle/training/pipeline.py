@@ -290,9 +290,15 @@ def _select(spec: ModelSpec, prep: Prepared, ends: Ends, series: dict[str, np.nd
     return h_select, stage2.select_epoch(h_select, epoch0), epoch0
 
 
-def early_selection_warning(selected: int, max_epochs: int, residual_lr: str) -> str | None:
-    """The warning of a residual selected within the first EARLY_FRACTION of its budget at the paper's rate (None
-    otherwise): `--residual-lr auto` also runs the selection at Adam's default rate, on the monitor alone."""
+def selection_warning(selected: int, max_epochs: int, residual_lr: str) -> str | None:
+    """The warning of a selected epoch at either end of the budget (None in between, and for 0, the rejected
+    residual, which has its own): in the last CENSORED_FRACTION the monitor loss was still falling, so
+    `--epochs`; in the first EARLY_FRACTION at the paper's rate it rose and stayed up, so `--residual-lr auto`,
+    which also runs the selection at Adam's default rate, on the monitor alone."""
+    if selected >= CENSORED_FRACTION * max_epochs:
+        return (f"the residual's epoch selection chose epoch {selected} of its {max_epochs}: the monitor loss was "
+                "still falling at the end of the budget, so the residual stopped before its monitor optimum; --epochs "
+                "sets a longer budget (docs/diagnostics.md, selected_epoch)")
     if residual_lr != "paper" or not 0 < selected <= EARLY_FRACTION * max_epochs:
         return None
     return (f"the residual's epoch selection chose epoch {selected} of {max_epochs} at the paper's rate: the monitor "
@@ -388,15 +394,9 @@ def _identify(spec: ModelSpec, cfg: TrainConfig, s: _Setup, say: Log, progress: 
         s.warnings.append("the residual was rejected: no stage-2 epoch beat the backbone alone (epoch 0) on the "
                           "monitor segment, so the proposed model equals the structured FIR")
         say(s.warnings[-1])
-    elif z is not None and selected >= CENSORED_FRACTION * cfg.max_epochs:
-        s.warnings.append(f"the residual's epoch selection chose epoch {selected} of its {cfg.max_epochs}: the monitor loss "
-                          "was still falling at the end of the budget, so the residual stopped before its monitor "
-                          "optimum; --epochs sets a longer budget (docs/diagnostics.md, selected_epoch)")
-        say(s.warnings[-1])
-    early = early_selection_warning(selected, cfg.max_epochs, cfg.residual_lr)
-    if early is not None:
-        s.warnings.append(early)
-        say(early)
+    elif z is not None and (edge := selection_warning(selected, cfg.max_epochs, cfg.residual_lr)) is not None:
+        s.warnings.append(edge)
+        say(edge)
 
     t0 = time.perf_counter()
     h_final = History()
