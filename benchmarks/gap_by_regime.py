@@ -64,8 +64,8 @@ def table(masks: dict[str, np.ndarray], err: dict[str, np.ndarray]) -> None:
 
 
 def main() -> None:
-    from phvehicle.arguments import build_parser, train_config
-    from phvehicle.cli import _load, fit_spec
+    from phvehicle.arguments import build_parser, resolved_options
+    from phvehicle.cli import _load
     from phvehicle.datasets.embedded import default_drive
     from phvehicle.report import evaluation as ev
     from phvehicle.training import pipeline
@@ -74,9 +74,9 @@ def main() -> None:
         print(__doc__)
         return
     args = build_parser().parse_args(["fit", *sys.argv[1:]])
-    _, spec = fit_spec(args)
+    resolved = resolved_options(args)
     drive = default_drive() if args.data is None else _load(args)
-    result = pipeline.fit(drive, spec, train_config(args), log=lambda m: print(m, file=sys.stderr))
+    result = pipeline.fit(drive, resolved.spec, resolved.config, log=lambda m: print(m, file=sys.stderr))
     prep, e = result.prep, result.ends.val
     out = ev.outputs_at(result.model, prep, e)
     y = prep.acc_bar[e]

@@ -182,9 +182,9 @@ def fit_worker(a: dict[str, Any]) -> dict[str, Any]:
         pipeline.fit = patched  # type: ignore[assignment]
     out = Path(a["out"])
     argv = ["fit"] + ([str(a["data"])] if a.get("data") else []) + ["--out", str(out), "--force", "--quiet",
-                                                                    "--stage1", a.get("stage1", "lsq")]
+                                                                    "--set", f"stage1={a.get('stage1', 'lsq')}"]
     if a.get("no_blackbox"):
-        argv.append("--no-blackbox")
+        argv += ["--set", "blackbox=false"]
     for mod in (cli, fitrun, pipeline):
         mod.time = clock  # type: ignore[attr-defined]
     try:

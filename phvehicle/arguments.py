@@ -1,7 +1,7 @@
 """The `phvehicle` command line's grammar: every subcommand, its arguments, their types and help.
 
 `cli.py` runs the commands; this module only declares them (`build_parser`) and turns the training options
-into a `TrainConfig` (`train_config`). Nothing here imports numpy: `cli.main` pins the BLAS threads first.
+into the spec and protocol a fit runs (`resolved_options`). Nothing here imports numpy: `cli.main` pins the BLAS threads first.
 """
 
 from __future__ import annotations
@@ -11,40 +11,11 @@ from pathlib import Path
 from typing import Any
 
 
-def replicates(text: str) -> int:
-    n = int(text)
-    if n != 0 and n < 20:
-        raise argparse.ArgumentTypeError(f"must be 0 (off) or >= 20 replicates, got {text}")
-    return n
-
-
-def positive_number(text: str) -> float:
-    x = float(text)
-    if not (x > 0 and x < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return x
-
-
-def epoch_budget(text: str) -> int:
-    """`--epochs N`, checked after parsing so that a bad value is one line (exit 2) like every bad input."""
-    from phvehicle.training.config import TrainConfig
-
-    try:
-        n = int(str(text).strip())
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise ValueError(f"--epochs {text!r}: expected a whole number of epochs >= 1 (the paper's budget is {TrainConfig.max_epochs})")
-    return n
-
-
 def data_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--columns", metavar="MAP", help=(
         "map contract names to your columns, with an optional unit: vel=Speed:kmh,acc=AccX,rpm=Engine Speed,brk=none "
         "(units in header names such as 'Velocity [km/h]' are recognised)"))
     p.add_argument("--drop-invalid", action="store_true", help="drop rows with NaN/inf (reported) instead of failing")
-    p.add_argument("--resample", action="store_true",
-                   help="accepted for compatibility: logs at 5-200 Hz are always resampled (anti-aliased) onto 20 Hz")
 
 
 def protocol_options(p: argparse.ArgumentParser) -> None:
@@ -56,53 +27,54 @@ def protocol_options(p: argparse.ArgumentParser) -> None:
         "a = dv/dt + g h'), auto (default: estimated from the data, see docs/data.md); needs an altitude column"))
 
 
-def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
-    """The options `fit` and `fleet` share: the model, the mass, the training protocol (TrainConfig fields),
-    reruns, progress, how to read the data and the split; `fleet` applies the first two to vehicles without
-    their own."""
-    from phvehicle.training.config import STAGE1_SOLVERS, TrainConfig
+# options folded into the presets and the spec's [protocol] (docs/cli.md): the one-line way to say each now
+FOLDED = {"--stage1": "--set stage1=VALUE", "--acc-lag": "--set acc_lag=VALUE", "--brake-mask": "--set brake_mask=VALUE",
+          "--residual-lr": "--set residual_lr=VALUE", "--epochs": "--set epochs=VALUE",
+          "--bootstrap": "--set bootstrap=VALUE", "--block-km": "--set block_km=VALUE",
+          "--no-blackbox": "--set blackbox=false", "--residual-bound": "--set residual.bound_mps2=VALUE",
+          "--mass-factor": "--set vehicle.mass_factor=VALUE", "--split": "--set split=VALUE",
+          "--acc-frame": "--set acc_frame=VALUE", "--resample": "nothing (logs are always resampled onto 20 Hz)"}
 
-    p.add_argument("--model", type=Path, help="model TOML for vehicles without their own (default: default.toml)"
-                   if fleet else "model TOML (default: the packaged default.toml)")
+
+def identification_options(p: argparse.ArgumentParser, fleet: bool) -> None:
+    """The options `fit` and `fleet` share: the preset, the model, the mass, `--set` for any protocol or model
+    key, the seed, reruns, progress and how to read the data; `fleet` applies them to every vehicle (a
+    manifest's mass_kg and model win)."""
+    from phvehicle.training.presets import DEFAULT_PRESET, PRESETS, PROTOCOL_KEYS
+
+    p.add_argument("--preset", choices=list(PRESETS), default=DEFAULT_PRESET, help=(
+        f"a whole configuration: best (default: the best measured one) or paper (the paper's model and protocol "
+        "exactly); docs/cli.md"))
+    p.add_argument("--model", type=Path, help="model TOML for vehicles without their own (over the preset)"
+                   if fleet else "model TOML over the preset, e.g. a run's model/resolved.toml to refit it exactly")
     p.add_argument("--mass", type=float, help="mass in kg for vehicles without a manifest mass_kg"
                    if fleet else "vehicle mass in kg (overrides [vehicle] mass_kg)")
-    p.add_argument("--mass-factor", metavar="GAMMA[,GAMMA...]", help=(
-        "mass factor gamma_m = M_eff / M of the rotating parts (overrides [vehicle] mass_factor"
-        + (" of every vehicle's model" if fleet else "") + "): one number, or one per gear from neutral (0) up, comma-separated; "
-        "1 is the paper's static mass (docs/model.md)"))
-    p.add_argument("--seed", type=int, default=7, help="random seed (default 7, as in the paper)")
-    p.add_argument("--acc-lag", default=TrainConfig.acc_lag, metavar="auto|off|SECONDS",
-                   help="delay of the acceleration behind dv/dt: estimated and removed when >= 2 samples (auto, "
-                        "default), kept (off), or given in seconds; evaluate and predict reuse the run's")
-    p.add_argument("--stage1", choices=list(STAGE1_SOLVERS), default=TrainConfig.stage1,
-                   help="backbone solver: bounded least squares (lsq, the paper's), the same iteratively reweighted "
-                        "with Huber or Tukey weights (robust to decelerations the channels cannot explain), or "
-                        f"nnodely projected gradient (default {TrainConfig.stage1})")
-    p.add_argument("--residual-bound", metavar="auto|B", help=(
-        "residual bound B in m/s^2 (overrides [residual] bound_mps2" + (" of every vehicle's model" if fleet else "")
-        + "); auto: the paper's 0.45 or a bound scaled with the backbone's error, whichever wins on the monitor "
-        "segment (docs/model.md)"))
-    p.add_argument("--residual-lr", default=TrainConfig.residual_lr, metavar="paper|auto|LR",
-                   help="stage-2 learning rate: the paper's 2e-4 (paper, default), chosen on the monitor segment "
-                        "between it and Adam's default 1e-3 (auto: one more epoch selection), or a number")
-    p.add_argument("--epochs", default=str(TrainConfig.max_epochs), metavar="N",
-                   help="stage-2 epoch budget: of the residual's epoch selection and, the same, of the black box, so "
-                        f"the comparison stays fair (default {TrainConfig.max_epochs}, the paper's; the run warns when "
-                        "the selection ends in its last 5 %%)")
-    p.add_argument("--brake-mask", choices=["auto", "on", "off"], default=TrainConfig.brake_mask,
-                   help="without a brake channel, the robust stage 1 leaves out the windows whose drive command is at "
-                        "its floor (accelerator released: where an unlogged friction brake can act): auto (default) "
-                        "when the data show braking there, on always, off never")
-    p.add_argument("--no-blackbox", action="store_true", help="skip the unstructured baseline")
-    p.add_argument("--bootstrap", type=replicates, default=200, metavar="N",
-                   help="stage-1 block-bootstrap replicates for the intervals (default 200; 0 = off)")
-    p.add_argument("--block-km", type=positive_number, default=1.0, metavar="KM",
-                   help="bootstrap block length in km of road (default 1.0, see docs/uncertainty.md)")
+    p.add_argument("--set", dest="settings", action="append", metavar="KEY=VALUE", help=(
+        f"set one protocol key ({', '.join(PROTOCOL_KEYS)}) or model key (TABLE.KEY, e.g. residual.bound_mps2=auto); "
+        "repeatable; docs/cli.md lists them"))
+    p.add_argument("--seed", type=int, help="random seed (default 7, as in the paper)")
     p.add_argument("--quiet", action="store_true", help="no progress bar" if fleet else "no progress output")
     p.add_argument("--force", action="store_true", help="refit vehicles whose run folder is complete"
                    if fleet else "replace an existing run folder")
     data_options(p)
-    protocol_options(p)
+
+
+def folded_option(argv: list[str]) -> str | None:
+    """The message for a `fit`/`fleet` option that the presets and `--set` replaced, else None."""
+    if not argv or argv[0] not in ("fit", "fleet"):
+        return None
+    for arg in argv[1:]:
+        flag = arg.split("=", 1)[0]
+        if flag in FOLDED:
+            return f"{flag} is now {FOLDED[flag]} (the options were folded into --preset and --set; docs/cli.md)"
+    return None
+
+
+def resolved_options(args: argparse.Namespace) -> Any:
+    """The spec and protocol `fit` runs (training.presets.resolve) from --preset, --model, --mass, --seed, --set."""
+    from phvehicle.training.presets import parse_settings, resolve
+
+    return resolve(args.preset, args.model, mass_kg=args.mass, seed=args.seed, settings=parse_settings(args.settings))
 
 
 def run_parser(sub: Any, name: str, summary: str, description: str, data: bool) -> argparse.ArgumentParser:
@@ -113,17 +85,6 @@ def run_parser(sub: Any, name: str, summary: str, description: str, data: bool) 
         p.add_argument("data", type=Path, help="drive log")
         data_options(p)
     return p
-
-
-def train_config(args: argparse.Namespace) -> Any:
-    from phvehicle.training.config import TrainConfig
-
-    epochs = epoch_budget(args.epochs)
-    return TrainConfig(seed=args.seed, stage1=args.stage1, bootstrap_replicates=args.bootstrap,
-                       brake_mask=getattr(args, "brake_mask", "auto"), residual_lr=getattr(args, "residual_lr", "paper"),
-                       bootstrap_block_m=1000.0 * args.block_km, acc_lag=args.acc_lag, split=getattr(args, "split", "auto"),
-                       acc_frame=getattr(args, "acc_frame", "auto"), max_epochs=epochs,
-                       blackbox_epochs=epochs)
 
 
 def build_parser() -> argparse.ArgumentParser:

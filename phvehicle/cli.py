@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from phvehicle.arguments import build_parser, train_config
+from phvehicle.arguments import build_parser, folded_option, resolved_options
 
 EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_INTERNAL = 2, 130, 1
 
@@ -35,7 +35,7 @@ def _load(args: argparse.Namespace, path: Path | None = None) -> Any:
     from phvehicle.datasets.io import load_drive, parse_column_map
 
     cmap = parse_column_map(args.columns)
-    drive = load_drive(path or args.data, cmap, drop_invalid=args.drop_invalid, resample=args.resample)
+    drive = load_drive(path or args.data, cmap, drop_invalid=args.drop_invalid)
     for name, column in (cmap or {}).items():  # the protocol never reads truth: say so when a user maps it in
         if isinstance(column, str) and column.startswith("true_"):
             drive.notes.append(f"--columns {name}={column}: '{column}' is the simulator's ground truth, not a "
@@ -214,9 +214,10 @@ class _Progress:
 def cmd_fit(args: argparse.Namespace) -> int:
     import torch
 
+    from phvehicle.training.presets import flat_settings
+    from phvehicle.api import VehicleModel
     from phvehicle.datasets.embedded import default_drive
-    from phvehicle.report.fitrun import fit_into_run
-    from phvehicle.report.run import check_out_dir
+    from phvehicle.report.run import RunError, check_out_dir
 
     t_start = time.perf_counter()
     threads = os.environ.get("PHVEHICLE_THREADS", "1")
@@ -224,19 +225,18 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise ValueError(f"environment variable PHVEHICLE_THREADS must be a positive integer, got {threads!r}")
     torch.set_num_threads(int(threads))
     out = check_out_dir(args.out or _fresh_run_dir())
-    if out.exists() and not args.force:
-        from phvehicle.report.run import RunError
-
+    if out.exists() and not args.force:  # refused before the work, not after it
         raise RunError(f"{out}: run folder already exists; use --force to replace it")
-    spec_path, spec = fit_spec(args)
-    cfg = train_config(args)
+    model = VehicleModel(mass_kg=args.mass, preset=args.preset, model=args.model, seed=args.seed,
+                         settings=flat_settings(args.settings))
+    cfg = model.resolve().config  # a bad setting fails before the data is read
     drive = default_drive() if args.data is None else _load(args)
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
                                       "stage1-gradient": cfg.gradient_epochs})
     label = None if args.data is not None else "embedded synthetic benchmark (seed 7, 50 min)"
-    _, metrics = fit_into_run(drive, spec, spec_path, cfg, out, force=args.force, file_label=label,
-                              blackbox=not args.no_blackbox, log=progress.log, progress=progress.epoch,
-                              t_start=t_start)
+    model.fit(drive, log=progress.log, progress=progress.epoch, label=label, t_start=t_start)
+    model.save(out, force=args.force)
+    metrics = model.metrics_
     r = metrics["rmse_val"]
     progress.log(f"done in {metrics['timings_s']['total']:.1f} s: validation RMSE proposed {r['proposed']:.4f}, "
                  f"structured FIR {r['structured_fir']:.4f}"
@@ -245,21 +245,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(f"phvehicle: warning: {w}", file=sys.stderr)
     print(out)
     return 0
-
-
-def fit_spec(args: argparse.Namespace) -> tuple[Any, Any]:
-    """(path, spec) that `fit` runs: `--model` or the default, with --mass, --residual-bound, --mass-factor."""
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
-
-    spec_path = args.model or DEFAULT_SPEC
-    spec = load_spec(spec_path)
-    if args.mass is not None:
-        spec = spec.with_mass(args.mass)
-    if args.residual_bound is not None:
-        spec = spec.with_bound(args.residual_bound)
-    if args.mass_factor is not None:
-        spec = spec.with_mass_factor(args.mass_factor)
-    return spec_path, spec
 
 
 def _fresh_run_dir() -> Path:
@@ -278,10 +263,13 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     if args.mass is not None and not 0 < args.mass <= 1e6:
         raise ValueError(f"--mass must be in (0, 1e6] kg, got {args.mass}")
     say = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    from phvehicle.training.presets import flat_settings
+
+    resolved_options(args)  # a bad preset, model or setting fails before anything is read or written
     summary = run_fleet(args.source, args.out, workers=args.workers, scheduler=args.scheduler, model=args.model,
-                        mass_kg=args.mass, residual_bound=args.residual_bound, mass_factor=args.mass_factor, columns=args.columns, config=train_config(args),
-                        blackbox=not args.no_blackbox, drop_invalid=args.drop_invalid, resample=args.resample,
-                        force=args.force, quiet=args.quiet, log=say)
+                        mass_kg=args.mass, columns=args.columns, preset=args.preset,
+                        settings=flat_settings(args.settings), seed=args.seed,
+                        drop_invalid=args.drop_invalid, force=args.force, quiet=args.quiet, log=say)
     n, failed = len(summary.rows), summary.failed
     say(f"{n - len(failed)} of {n} vehicles identified in {summary.seconds:.0f} s "
         f"({len(summary.skipped)} complete earlier); tables in {summary.out}")
@@ -295,9 +283,9 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from phvehicle.report.apply import evaluate_run
+    from phvehicle.api import VehicleModel
 
-    info = evaluate_run(args.run, _load(args))
+    info = VehicleModel.load(args.run).evaluate(_load(args))
     if args.json:
         _print_json(info)
         return 0
@@ -312,8 +300,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from phvehicle.report.apply import predict_run
-    from phvehicle.report.run import RunError, check_out_dir
+    from phvehicle.report.apply import prediction_table
+    from phvehicle.report.loadrun import load_run
+    from phvehicle.report.run import RunError, check_out_dir, write_text
 
     out = check_out_dir(args.out)
     _refuse_inside_run(out, args.run)
@@ -323,29 +312,18 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise RunError(f"{out}: is a folder; --out must be a CSV file path")
     if out.exists() and not args.force:
         raise RunError(f"{out}: already exists; use --force to overwrite")
-    n, warnings = predict_run(args.run, _load(args), out)
-    print(f"wrote {out}: {n} samples")
+    table, warnings = prediction_table(load_run(args.run), _load(args))
+    write_text(out, table.to_csv(index=False, float_format="%.6g", lineterminator="\n"))
+    print(f"wrote {out}: {len(table)} samples")
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from phvehicle.models import export, fused
-    from phvehicle.report.loadrun import load_run
-    from phvehicle.report.run import RunError, check_out_dir
+    from phvehicle.api import VehicleModel
 
-    out = check_out_dir(args.out)
-    _refuse_inside_run(out, args.run)
-    run = load_run(args.run)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise RunError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
-    writer = {"torch": export.export_torch, "onnx": export.export_onnx, "json": export.save_model_json,
-              "fused": fused.export_fused}[args.format]
-    path = writer(export.inference_model(run.model, workspace=out), out)
-    print(path)
+    print(VehicleModel.load(args.run).export(args.out, format=args.format))
     return 0
 
 
@@ -366,6 +344,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # numpy's BLAS starts one thread per core unless told before it loads; PHVEHICLE_THREADS sets both
     for key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(key, os.environ.get("PHVEHICLE_THREADS", "1"))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    folded = folded_option(argv)
+    if folded is not None:
+        print(f"phvehicle: error: {folded}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     args = build_parser().parse_args(argv)
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

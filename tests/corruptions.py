@@ -182,8 +182,6 @@ CASES: list[Case] = [
     Case("short gap in time (0.1 s)", "time", lambda d: plain(d.assign(time=d.time + 0.1 * (d.index >= 1000))),
          Accept(note="bridged 1 short gap(s)")),
     Case("10 Hz log", "time", lambda d: plain(d.iloc[::2]), Accept(note="resampled (anti-aliased polyphase FIR) 2400 rows at 10 Hz")),
-    Case("10 Hz log with --resample (no effect)", "time", lambda d: plain(d.iloc[::2], ["--resample"]),
-         Accept(note="resampled (anti-aliased polyphase FIR) 2400 rows at 10 Hz")),
     Case("4 Hz log", "time", lambda d: plain(d.iloc[::5]), Reject("time", 3, "sample rate 4 Hz")),
     Case("time scaled by 2 (inconsistent with vel and acc)", "time", lambda d: plain(d.assign(time=d.time * 2)),
          Reject("time", None, "runs too fast for vel and acc")),

@@ -63,12 +63,12 @@ def test_corrupted_file_through_fit(case, case_dir, tmp_path, capsys, monkeypatc
     out = tmp_path / "runs" / "r"
     expect = case.expect("fit")
     if isinstance(expect, Reject):
-        o = cli(["fit", path, "--out", out, "--quiet", "--no-blackbox", *args], capsys)
+        o = cli(["fit", path, "--out", out, "--quiet", "--set", "blackbox=false", *args], capsys)
         assert_bad_input(o, path, expect.column, expect.line, expect.pattern)
         assert not reached
     else:
         with pytest.raises(_TrainingReached):
-            main(["fit", str(path), "--out", str(out), "--quiet", "--no-blackbox", *args])
+            main(["fit", str(path), "--out", str(out), "--quiet", "--set", "blackbox=false", *args])
         assert len(reached) == 1 and reached[0].n >= 25
         assert np.isfinite(reached[0].frame.drop(columns="segment").to_numpy(dtype=float)).all()
     assert not out.exists()  # no partial run folder, and nothing staged left behind
@@ -120,7 +120,7 @@ def test_subprocess_bad_input_prints_one_line(case_dir, fitted_run, tmp_path):
     procs = {}
     for i, (name, command) in enumerate(runs.items()):
         path, args = case_dir[name]
-        argv = {"fit": ["fit", path, "--out", tmp_path / f"r{i}", "--no-blackbox"],
+        argv = {"fit": ["fit", path, "--out", tmp_path / f"r{i}", "--set", "blackbox=false"],
                 "predict": ["predict", fitted_run, path, "--out", tmp_path / f"p{i}.csv"],
                 "inspect": ["inspect", path]}[command]
         procs[name] = (path, subprocess.Popen([sys.executable, "-m", "phvehicle.cli", *map(str, argv), *args],

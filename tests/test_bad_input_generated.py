@@ -86,10 +86,9 @@ def variants(draw, base: pd.DataFrame) -> Variant:
     if kind == "time_gap":  # up to 3 missing samples are bridged, a longer gap starts a segment
         row, extra = draw(st.integers(1, n - 1)), draw(st.one_of(st.floats(0.03, 0.14), st.floats(0.16, 30.0)))
         df = df.assign(time=df["time"] + extra * (df.index >= row))
-        args = ["--resample"] if draw(st.booleans()) else []  # no effect any more
         if extra < 0.15:
-            return Variant(kind, df, args=args, expect=Accept(note="bridged 1 short gap(s)"))
-        return Variant(kind, df, args=args, expect=Accept(note="each starts a new segment"), segments=2)
+            return Variant(kind, df, expect=Accept(note="bridged 1 short gap(s)"))
+        return Variant(kind, df, expect=Accept(note="each starts a new segment"), segments=2)
     if kind == "rate":
         if draw(st.booleans()):  # logged at a lower rate: every m-th sample, true time stamps
             m = draw(st.integers(2, 5))

@@ -106,11 +106,11 @@ def test_profile_grade_model_refuses_benchmark_format(fitted_run, tmp_path, caps
 
 
 def test_epochs_sets_one_budget_for_the_residual_and_the_black_box(short_drive_dir, tmp_path, capsys):
-    """`fit --epochs N`: the residual's epoch selection and the black box both train N epochs (patience 80
+    """`fit --set epochs=N`: the residual's epoch selection and the black box both train N epochs (patience 80
     cannot stop a run this short), and the run records the budget."""
     out = tmp_path / "e3"
-    assert main(["fit", str(short_drive_dir / "drive.csv"), "--out", str(out), "--quiet", "--epochs", "3",
-                 "--bootstrap", "0"]) == 0
+    assert main(["fit", str(short_drive_dir / "drive.csv"), "--out", str(out), "--quiet", "--set", "epochs=3",
+                 "--set", "bootstrap=0"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["config"]["max_epochs"] == 3 and m["config"]["blackbox_epochs"] == 3
     assert m["epochs_run_selection"] == 3 and 0 <= m["selected_epoch"] <= 3
@@ -124,7 +124,8 @@ def test_epochs_sets_one_budget_for_the_residual_and_the_black_box(short_drive_d
 def test_bad_epochs_is_one_line_exit_2(command, value, short_drive_dir, tmp_path, capsys):
     out = tmp_path / "out"
     argv = [command, str(short_drive_dir / ("drive.csv" if command == "fit" else "")), "--out", str(out), "--quiet",
-            "--epochs", value]
+            "--set", f"epochs={value}"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("phvehicle: error: --epochs") and len(err.splitlines()) == 1 and not out.exists()
+    assert err.startswith("phvehicle: error: ") and "[protocol] epochs" in err and len(err.splitlines()) == 1
+    assert not out.exists()

@@ -56,7 +56,7 @@ def test_degenerate_drive_warns_for_each_case(tmp_path, capsys):
     degenerate.to_csv(data, index=False)
     original.to_csv(other, index=False)
     run = tmp_path / "run"
-    o = cli(["fit", data, "--out", run, "--no-blackbox", "--quiet"], capsys)
+    o = cli(["fit", data, "--out", run, "--set", "blackbox=false", "--quiet"], capsys)
     assert_no_traceback(o)
     assert o.rc == 0, o.err
     m = strict_json((run / "metrics.json").read_text())
@@ -95,7 +95,7 @@ def test_unusable_drives_are_refused_before_training(name, pattern, case_dir, tm
 
     reached = []
     monkeypatch.setattr(pipeline, "_identify", lambda *a, **k: reached.append(1))  # training must not start
-    o = cli(["fit", path, "--out", tmp_path / "r", "--no-blackbox"], capsys)
+    o = cli(["fit", path, "--out", tmp_path / "r", "--set", "blackbox=false"], capsys)
     assert_bad_input(o, path, "vel", None, pattern)
     assert not reached and not (tmp_path / "r").exists()
 
@@ -127,7 +127,7 @@ def test_too_little_driving_is_refused(tmp_path, capsys):
                        "gear": np.where(vel > 0, 6, 0), "alt": 200.0, "acc": acc})
     path = tmp_path / "standing.csv"
     path.write_text(csv_text(df))
-    o = cli(["fit", path, "--out", tmp_path / "r", "--no-blackbox"], capsys)
+    o = cli(["fit", path, "--out", tmp_path / "r", "--set", "blackbox=false"], capsys)
     assert_bad_input(o, path, "vel", None, r"only \d+ samples with v >= 1 m/s in the training segment")
 
 

@@ -1,7 +1,7 @@
 """The fleet job on a real LocalCluster (2 process workers), real files, no mocks.
 
 Three simulated vehicles x two 3-minute trips with known payload, plus one vehicle with a broken file.
-Training is shortened with TrainConfig's epoch knobs; everything else is the default protocol.
+Training is shortened with `--set epochs=12`; everything else is the default preset.
 """
 
 from __future__ import annotations
@@ -24,12 +24,10 @@ from conftest import REPO
 from fleetsim import write_fleet
 from phvehicle.datasets.io import load_drive
 from phvehicle.fleet.run import run_fleet
-from phvehicle.models.spec import DEFAULT_SPEC, load_spec
-from phvehicle.report.fitrun import fit_into_run
-from phvehicle.training.config import TrainConfig
+from phvehicle.api import VehicleModel
 
 PAYLOADS = {"car_a": [0.0, 150.0], "car_b": [0.0, 80.0], "car_c": [120.0, 0.0]}
-CFG = TrainConfig(max_epochs=12, patience=6, blackbox_epochs=6, bootstrap_replicates=20)
+SETTINGS = {"epochs": 12, "bootstrap": 20}  # `--set epochs=12 --set bootstrap=20`: a short stage 2
 PAYLOAD_TOLERANCE_KG = 50.0  # the issue's target on a ~1500 kg car
 
 
@@ -44,7 +42,7 @@ def fleet_dir(tmp_path_factory) -> tuple[Path, dict]:
 def folder_run(fleet_dir, tmp_path_factory):
     root, _ = fleet_dir
     out = tmp_path_factory.mktemp("fleet_out") / "f"
-    summary = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
+    summary = run_fleet(root / "folder", out, workers=2, settings=SETTINGS, quiet=True)
     return out, summary
 
 
@@ -80,13 +78,13 @@ def test_every_vehicle_identified_and_tables_written(folder_run):
 
 
 def test_results_identical_to_sequential_fit(folder_run, fleet_dir, tmp_path):
-    """Each vehicle's run folder equals `phvehicle fit FOLDER/<vehicle>` (the CLI's own code path,
+    """Each vehicle's run folder equals `VehicleModel().fit(FOLDER/<vehicle>)`'s (the API the CLI runs,
     with its in-fit child processes), timings aside."""
     out, _ = folder_run
     root, _ = fleet_dir
     for v in PAYLOADS:
         seq = tmp_path / v
-        fit_into_run(load_drive(root / "folder" / v), load_spec(DEFAULT_SPEC), DEFAULT_SPEC, CFG, seq)
+        VehicleModel(settings=SETTINGS).fit(load_drive(root / "folder" / v)).save(seq)
         fleet_run = out / "vehicles" / v
         assert _comparable(fleet_run) == _comparable(seq)
         for rel in ("model/state.json", "training_history.csv"):  # every parameter, every epoch's losses
@@ -98,7 +96,7 @@ def test_rerun_skips_complete_vehicles(folder_run, fleet_dir):
     out, first = folder_run
     root, _ = fleet_dir
     before = {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS}
-    again = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
+    again = run_fleet(root / "folder", out, workers=2, settings=SETTINGS, quiet=True)
     assert again.skipped == sorted(PAYLOADS)
     assert {v: (out / "vehicles" / v / "metrics.json").stat().st_mtime_ns for v in PAYLOADS} == before
     assert pd.read_csv(out / "fleet.csv")["A_N"].tolist() == pytest.approx([r["A_N"] for r in first.rows], rel=1e-9)
@@ -106,7 +104,7 @@ def test_rerun_skips_complete_vehicles(folder_run, fleet_dir):
     st = trip.stat()
     os.utime(trip, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     try:
-        changed = run_fleet(root / "folder", out, workers=2, config=CFG, quiet=True)
+        changed = run_fleet(root / "folder", out, workers=2, settings=SETTINGS, quiet=True)
     finally:
         os.utime(trip, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert [r["status"] for r in changed.rows] == ["ok", "error", "ok"] and "--force" in changed.rows[1]["error"]
@@ -153,7 +151,7 @@ def test_manifest_payload_broken_file_and_killed_worker(fleet_dir, folder_run, t
 
     killer = threading.Thread(target=kill_one, daemon=True)
     killer.start()
-    summary = run_fleet(manifest, out, workers=2, config=CFG, quiet=True)
+    summary = run_fleet(manifest, out, workers=2, settings=SETTINGS, quiet=True)
     killer.join(1)
     assert killed, "no vehicle was seen in the middle of its fit"
     rows = {r["vehicle"]: r for r in summary.rows}
@@ -221,7 +219,7 @@ def test_external_cluster_by_address(fleet_dir, folder_run, tmp_path):
 
         with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
             c.wait_for_workers(1, timeout=120)
-        s = run_fleet(manifest, tmp_path / "ext", scheduler=f"tcp://127.0.0.1:{port}", config=CFG, quiet=True)
+        s = run_fleet(manifest, tmp_path / "ext", scheduler=f"tcp://127.0.0.1:{port}", settings=SETTINGS, quiet=True)
         with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:  # the task stopped the worker's profiler
             profiling = c.run(lambda dask_worker: dask_worker.periodic_callbacks["profile"].is_running())
     finally:
@@ -280,7 +278,7 @@ def test_bad_split_is_one_line_exit_2(tmp_path, capsys):
 
     (tmp_path / "m.csv").write_text("vehicle,path\ncar,a.csv\n")
     assert main(["fleet", str(tmp_path / "m.csv"), "--out", str(tmp_path / "out"), "--quiet",
-                 "--split", "fraction:2"]) == 2
+                 "--set", "split=fraction:2"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "fraction:2" in err, err
     assert not (tmp_path / "out").exists()
@@ -303,8 +301,8 @@ def test_trip_rows_follow_the_rows_the_preprocessing_drops(fleet_dir, tmp_path):
         f.to_csv(folder / f"trip{k:02d}.csv", index=False)
         raw_rows += len(f)
     (vehicle,) = read_inputs(tmp_path / "lagged")
-    options = {"columns": None, "model": None, "mass_kg": None, "residual_bound": None, "config": CFG,
-               "blackbox": False, "drop_invalid": False, "resample": False}
+    options = {"columns": None, "model": None, "mass_kg": None, "preset": "best",
+               "settings": {**SETTINGS, "blackbox": "false"}, "seed": None, "drop_invalid": False}
     job = VehicleJob(vehicle=vehicle, out=str(tmp_path / "out"), force=False, threads=1, children=False,
                      fingerprint=fingerprint(job_options(options), vehicle), **options)
     got = run_vehicle(job)
@@ -337,7 +335,7 @@ def test_between_trip_intervals_reach_the_fleet_row():
 
 
 def test_residual_bound_reaches_every_vehicle_and_its_fingerprint(fleet_dir, tmp_path, capsys):
-    """`fleet --residual-bound B` overrides each vehicle's bound_mps2 (the run's spec.toml holds it), changes
+    """`fleet --set residual.bound_mps2=B` overrides each vehicle's bound_mps2 (the run's resolved.toml holds it), changes
     the fingerprint (a fleet of another bound is refitted, never reused), and a bad B is one line, exit 2,
     before anything is written (in-process task, as above)."""
     from phvehicle.cli import main
@@ -346,18 +344,19 @@ def test_residual_bound_reaches_every_vehicle_and_its_fingerprint(fleet_dir, tmp
 
     root, _ = fleet_dir
     vehicle = next(v for v in read_inputs(root / "folder") if v.name == "car_a")
-    options = {"columns": None, "model": None, "mass_kg": None, "residual_bound": "3.4", "config": CFG,
-               "blackbox": False, "drop_invalid": False, "resample": False}
+    options = {"columns": None, "model": None, "mass_kg": None, "preset": "best",
+               "settings": {**SETTINGS, "blackbox": "false", "residual.bound_mps2": "3.4"}, "seed": None,
+               "drop_invalid": False}
     fp = fingerprint(job_options(options), vehicle)
-    assert fp != fingerprint(job_options({**options, "residual_bound": None}), vehicle)
+    assert fp != fingerprint(job_options({**options, "settings": {**SETTINGS, "blackbox": "false"}}), vehicle)
     job = VehicleJob(vehicle=vehicle, out=str(tmp_path / "out"), force=False, threads=1, children=False,
                      fingerprint=fp, **options)
     got = run_vehicle(job)
     assert got["row"]["status"] == "ok", got["row"].get("error")
-    spec_text = (tmp_path / "out" / "vehicles" / "car_a" / "model" / "spec.toml").read_text()
+    spec_text = (tmp_path / "out" / "vehicles" / "car_a" / "model" / "resolved.toml").read_text()
     assert "bound_mps2 = 3.4" in spec_text
     out = tmp_path / "bad"
-    assert main(["fleet", str(root / "folder"), "--out", str(out), "--residual-bound", "-1", "--quiet"]) == 2
+    assert main(["fleet", str(root / "folder"), "--out", str(out), "--set", "residual.bound_mps2=-1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--residual-bound" in err[0]
+    assert len(err) == 1 and "[residual] bound_mps2" in err[0]
     assert not out.exists()

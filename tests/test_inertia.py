@@ -201,9 +201,9 @@ def test_an_inertia_run_predicts_and_exports_with_engine_step(track_csv, tmp_pat
 
     cols = TRACK + ",rpm=engine_speed(rpm)"
     run = tmp_path / "run"
-    assert main(["fit", str(track_csv), "--mass", "780", "--columns", cols, "--out", str(run), "--bootstrap", "0",
-                 "--no-blackbox", "--epochs", "5", "--quiet"]) == 0
-    assert "[inertia]\nenabled = true" in (run / "model" / "spec.toml").read_text()
+    assert main(["fit", str(track_csv), "--mass", "780", "--columns", cols, "--out", str(run), "--set", "bootstrap=0",
+                 "--set", "blackbox=false", "--set", "epochs=5", "--quiet"]) == 0
+    assert "[inertia]\nenabled = true" in (run / "model" / "resolved.toml").read_text()
     metrics = json.loads((run / "metrics.json").read_text())
     assert "inertia_exchanged_kWh" in metrics["diagnostics"]["energy"]
     block = metrics["parameters"]["engine_inertia"]

@@ -487,16 +487,20 @@ def two_files(tmp_path: Path) -> Path:
     return folder
 
 
-@pytest.mark.parametrize("args, pattern", [
-    (["--split", "files:2"], r"trips: --split files:2 holds out 2 file\(s\), but the drive has only 2 file\(s\) "
-                             r"\(t0.csv, t1.csv\)"),
-    (["--columns", "vel=vel:furlong"], r"unknown unit 'furlong' for vel \(speed\); known units: m/s, km/h"),
-    (["--columns", "alt=none", "--acc-frame", "specific"], r"trips: --acc-frame specific needs an altitude column"),
+@pytest.mark.parametrize("inspect_args, fit_args, pattern", [
+    (["--split", "files:2"], ["--set", "split=files:2"],
+     r"trips: --split files:2 holds out 2 file\(s\), but the drive has only 2 file\(s\) \(t0.csv, t1.csv\)"),
+    (["--columns", "vel=vel:furlong"], ["--columns", "vel=vel:furlong"],
+     r"unknown unit 'furlong' for vel \(speed\); known units: m/s, km/h"),
+    (["--columns", "alt=none", "--acc-frame", "specific"], ["--columns", "alt=none", "--set", "acc_frame=specific"],
+     r"trips: --acc-frame specific needs an altitude column"),
 ])
-def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path: Path, capsys, args: list[str], pattern: str) -> None:
+def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path: Path, capsys, inspect_args: list[str],
+                                                      fit_args: list[str], pattern: str) -> None:
     folder = two_files(tmp_path)
-    for command in (["inspect", folder], ["fit", folder, "--out", tmp_path / "run", "--quiet", "--no-blackbox"]):
-        rc, out, err = cli([*command, *args], capsys)
+    for command in (["inspect", folder, *inspect_args],
+                    ["fit", folder, "--out", tmp_path / "run", "--quiet", "--set", "blackbox=false", *fit_args]):
+        rc, out, err = cli(command, capsys)
         assert rc == 2 and re.search(pattern, err) and err.count("\n") == 1, err
         assert not (tmp_path / "run").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["trips"]

@@ -87,7 +87,7 @@ def test_stage1_recovers_road_load_from_data_with_rotating_inertia():
 
 
 def test_fit_with_the_true_mass_factor_end_to_end(short_drive_dir, tmp_path):
-    """`fit --mass-factor` with the simulated car's own M_eff(G) / M: the run stores the factors and reloads with
+    """`fit --set vehicle.mass_factor=...` with the simulated car's own M_eff(G) / M: the run stores the factors and reloads with
     them (evaluate, predict), the power identity of eq. (22) still closes with p_dot = gamma_m M a, and the
     predicted forces sum to gamma_m M a_hat."""
     truth = json.loads((short_drive_dir / "truth.json").read_text())
@@ -95,10 +95,10 @@ def test_fit_with_the_true_mass_factor_end_to_end(short_drive_dir, tmp_path):
     gammas = [m_eff[str(g)] / truth["mass_kg"] for g in range(len(m_eff))]
     out = tmp_path / "run"
     arg = ",".join(f"{x:.6f}" for x in gammas)
-    assert main(["fit", str(short_drive_dir / "drive.csv"), "--mass-factor", arg, "--out", str(out), "--quiet",
-                 "--no-blackbox"]) == 0
+    assert main(["fit", str(short_drive_dir / "drive.csv"), "--set", f"vehicle.mass_factor={arg}", "--out", str(out), "--quiet",
+                 "--set", "blackbox=false"]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    spec = load_spec(out / "model" / "spec.toml")
+    spec = load_spec(out / "model" / "resolved.toml")
     assert spec.vehicle.mass_factor == tuple(round(x, 6) for x in gammas)
     assert any(n.startswith("mass factor gamma_m") and "(gear 1)" in n for n in m["notes"])
     d = m["diagnostics"]
@@ -114,17 +114,17 @@ def test_fit_with_the_true_mass_factor_end_to_end(short_drive_dir, tmp_path):
 
 def test_bad_mass_factor_exits_2_and_writes_nothing(short_drive_dir, tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["fit", "--mass-factor", "0.5", "--out", str(out), "--quiet"]) == 2
+    assert main(["fit", "--set", "vehicle.mass_factor=0.5", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "--mass-factor" in err and len(err.splitlines()) == 1 and not out.exists()
+    assert "[vehicle] mass_factor" in err and len(err.splitlines()) == 1 and not out.exists()
     # two values, but the drive's gear column reaches gear 6: refused once the gears are known
-    assert main(["fit", str(short_drive_dir / "drive.csv"), "--mass-factor", "1.02,1.2", "--out", str(out),
+    assert main(["fit", str(short_drive_dir / "drive.csv"), "--set", "vehicle.mass_factor=1.02,1.2", "--out", str(out),
                  "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert "[vehicle] mass_factor has 2 values" in err and len(err.splitlines()) == 1 and not out.exists()
     fleet = tmp_path / "fleet"
-    assert main(["fleet", str(short_drive_dir), "--mass-factor", "x", "--out", str(fleet), "--quiet"]) == 2
-    assert "--mass-factor" in capsys.readouterr().err and not fleet.exists()
+    assert main(["fleet", str(short_drive_dir), "--set", "vehicle.mass_factor=x", "--out", str(fleet), "--quiet"]) == 2
+    assert "[vehicle] mass_factor" in capsys.readouterr().err and not fleet.exists()
 
 
 def test_trip_gain_and_payload_follow_the_mass_factor():

@@ -87,8 +87,8 @@ def noacc_run(noacc_csv, tmp_path_factory):
     from phvehicle.cli import main
 
     out = tmp_path_factory.mktemp("runs") / "noacc"
-    assert main(["fit", str(noacc_csv / "noacc.csv"), "--out", str(out), "--quiet", "--no-blackbox",
-                 "--bootstrap", "0"]) == 0
+    assert main(["fit", str(noacc_csv / "noacc.csv"), "--out", str(out), "--quiet", "--set", "blackbox=false",
+                 "--set", "bootstrap=0"]) == 0
     return out
 
 
@@ -137,16 +137,16 @@ def test_inspect_reports_the_derived_target(noacc_csv, capsys):
 
 
 @pytest.mark.parametrize("argv, pattern", [
-    (["--acc-frame", "specific"], "--acc-frame specific describes an accelerometer"),
-    (["--acc-lag", "0.3"], "--acc-lag 0.3 shifts the accelerometer"),
+    (["--set", "acc_frame=specific"], "--acc-frame specific describes an accelerometer"),
+    (["--set", "acc_lag=0.3"], "--acc-lag 0.3 shifts the accelerometer"),
 ])
 def test_options_that_need_an_accelerometer_are_refused(noacc_csv, tmp_path, capsys, argv, pattern):
     path = noacc_csv / "noacc.csv"
     out = tmp_path / "run"
-    o = cli(["fit", path, "--out", out, "--quiet", "--no-blackbox", *argv], capsys)
+    o = cli(["fit", path, "--out", out, "--quiet", "--set", "blackbox=false", *argv], capsys)
     assert_bad_input(o, path, None, None, pattern)
     assert not out.exists() and not leftovers(tmp_path)
-    o = cli(["fit", noacc_csv / "acc.csv", "--columns", "acc=none", "--out", out, "--quiet", "--no-blackbox", *argv],
+    o = cli(["fit", noacc_csv / "acc.csv", "--columns", "acc=none", "--out", out, "--quiet", "--set", "blackbox=false", *argv],
             capsys)
     assert_bad_input(o, noacc_csv / "acc.csv", None, None, pattern)
 

@@ -179,9 +179,9 @@ def test_a_pedal_run_predicts_evaluates_and_exports_with_the_logged_inputs_only(
     data = _pedal_drive(tmp_path / "drive.csv", 4.0, 5, "throttle(%)")
     cols = "time=time,vel=vel,trq=throttle(%),acc=acc,brk=none,gear=none,alt=none"
     run = tmp_path / "run"
-    assert main(["fit", str(data), "--columns", cols, "--out", str(run), "--bootstrap", "0", "--no-blackbox",
-                 "--stage1", "lsq"]) == 0
-    stored = (run / "model" / "spec.toml").read_text()
+    assert main(["fit", str(data), "--columns", cols, "--out", str(run), "--set", "bootstrap=0", "--set", "blackbox=false",
+                 "--set", "stage1=lsq"]) == 0
+    stored = (run / "model" / "resolved.toml").read_text()
     assert "pedal_map = true" in stored and "pedal_power = true" in stored and "pedal_knots = [" in stored
     assert json.loads((run / "metrics.json").read_text())["parameters"]["pedal_knots"]
     out = tmp_path / "pred.csv"

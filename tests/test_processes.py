@@ -41,7 +41,7 @@ def cli_runs(clean_drive, tmp_path_factory) -> dict[str, Path]:
     shutil.copy(clean_drive.parent / "truth.json", messy.parent / "truth.json")
     jobs = {"clean": [clean_drive], "messy": [messy, *args]}
     procs = {name: subprocess.Popen([sys.executable, "-m", "phvehicle.cli", "fit", *map(str, argv), "--out",
-                                     str(root / name), "--no-blackbox", "--quiet"], stdout=subprocess.PIPE,
+                                     str(root / name), "--set", "blackbox=false", "--quiet"], stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True, env=ENV, cwd=REPO)
              for name, argv in jobs.items()}
     for name, proc in procs.items():
@@ -129,7 +129,7 @@ def test_sigint_mid_fit_leaves_no_partial_files(cli_runs, clean_drive, tmp_path)
     sibling = tmp_path / "sibling"
     shutil.copytree(cli_runs["clean"], sibling)
     before = tree_digest(earlier)
-    p, elapsed, _ = _interrupt_fit(clean_drive, earlier, signal.SIGINT, ["--force", "--no-blackbox"])
+    p, elapsed, _ = _interrupt_fit(clean_drive, earlier, signal.SIGINT, ["--force", "--set", "blackbox=false"])
     print(f"\nSIGINT: exit {p.returncode} {elapsed:.1f} s after the signal")
     assert p.returncode == 130, p.stderr
     assert "Traceback" not in p.stderr and p.stderr.strip().splitlines()[-1] == (

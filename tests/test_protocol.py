@@ -42,7 +42,7 @@ def test_validation_acc_never_reaches_the_fit(short_drive_dir, drive_frame, fitt
     changed.loc[val, "acc"] += np.random.default_rng(0).normal(0.0, 0.5, int(val.sum()))
     changed.to_csv(tmp_path / "changed.csv", index=False)
     m0, s0 = (json.loads((fitted_run / f).read_text()) for f in ("metrics.json", "model/state.json"))
-    m1, s1 = _fit(tmp_path / "changed.csv", tmp_path / "b", "--no-blackbox")
+    m1, s1 = _fit(tmp_path / "changed.csv", tmp_path / "b", "--set", "blackbox=false")
     assert s1["parameters"] == s0["parameters"]
     assert s1["scales"] == s0["scales"] and s1["b_star"] == s0["b_star"]
     assert m1["selected_epoch"] == m0["selected_epoch"] and m1["parameters"] == m0["parameters"]

@@ -71,8 +71,8 @@ def test_fit_without_spec_on_a_log_without_gear_and_brake(short_drive_dir, tmp_p
     frame = pd.read_csv(short_drive_dir / "drive.csv")
     frame.drop(columns=[c for c in frame.columns if c.lower() in ("gear", "brk")]).to_csv(csv, index=False)
     out = tmp_path / "run"
-    assert main(["fit", str(csv), "--columns", "gear=none,brk=none", "--out", str(out), "--quiet", "--no-blackbox",
-                 "--bootstrap", "0"]) == 0
+    assert main(["fit", str(csv), "--columns", "gear=none,brk=none", "--out", str(out), "--quiet", "--set", "blackbox=false",
+                 "--set", "bootstrap=0"]) == 0
     m = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     assert list(m["parameters"]["drive_kernels"]) == ["1"] and m["parameters"]["brake_kernel"] is None
     assert any("single-speed" in n for n in m["notes"]) and any("no brake column" in w for w in m["warnings"])
@@ -83,7 +83,7 @@ def test_fit_without_spec_on_a_log_without_gear_and_brake(short_drive_dir, tmp_p
     assert m["uncertainty"]["not_identified"] == {"road_load_A_N": confound, "c0": confound}
     assert m["warnings"].count(confound) == 1
     assert "(not identified: confounded with a command offset" in (out / "report.md").read_text(encoding="utf-8")
-    spec = load_spec(out / "model" / "spec.toml")
+    spec = load_spec(out / "model" / "resolved.toml")
     assert spec.resolved and spec.drive.gears == (1,) and not spec.brake.enabled and spec.residual.bound_mps2 == 0.45
     x = m["extrapolation"]
     assert set(x["input_ranges"]) == {"vel", "trq", "grade"} and 0.0 <= x["share_outside"] <= 1.0
@@ -147,12 +147,13 @@ def test_residual_bound_option_overrides_the_spec():
 
 def test_residual_bound_option_refuses_bad_values_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["fit", "--residual-bound", "huge", "--out", str(out), "--quiet"]) == 2
-    assert "--residual-bound" in capsys.readouterr().err and not out.exists()
+    assert main(["fit", "--set", "residual.bound_mps2=huge", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "[residual] bound_mps2" in err and "with --set" in err and len(err.splitlines()) == 1 and not out.exists()
 
 
 def test_residual_lr_auto_is_chosen_on_the_monitor_segment(short_drive_dir):
-    """`--residual-lr auto`: the epoch selection runs at the paper's 2e-4 and at Adam's 1e-3, and the rate with
+    """`residual_lr = "auto"`: the epoch selection runs at the paper's 2e-4 and at Adam's 1e-3, and the rate with
     the lower monitor loss at its selected epoch is kept, in the config the final residual is trained with."""
     from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
@@ -178,9 +179,9 @@ def test_residual_lr_values(tmp_path, capsys):
     fixed = TrainConfig(residual_lr="5e-4")
     assert fixed.lr == 5e-4 and fixed.lr_candidates() == (5e-4,)
     for bad in ("fast", "0", "-1e-3", "nan", "2"):
-        with pytest.raises(ValueError, match="--residual-lr"):
+        with pytest.raises(ValueError, match="residual_lr"):
             TrainConfig(residual_lr=bad)
     out = tmp_path / "run"
-    assert main(["fit", "--residual-lr", "fast", "--out", str(out), "--quiet"]) == 2
+    assert main(["fit", "--set", "residual_lr=fast", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--residual-lr 'fast'" in err[0] and not out.exists()
+    assert len(err) == 1 and "residual_lr 'fast'" in err[0] and not out.exists()

@@ -286,7 +286,7 @@ def test_fit_without_brake_channel_leaves_out_the_released_windows(tmp_path):
     sim.frame[CONTRACT].to_csv(tmp_path / "drive.csv", index=False)
     out = tmp_path / "run"
     assert main(["fit", str(tmp_path / "drive.csv"), "--columns", "brk=none", "--out", str(out), "--quiet",
-                 "--no-blackbox", "--bootstrap", "0"]) == 0
+                 "--set", "blackbox=false", "--set", "bootstrap=0"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     rob = m["stage1"]["robust"]
     mask = rob["released_mask"]

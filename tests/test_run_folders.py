@@ -40,10 +40,10 @@ def test_earlier_runs_and_inputs_are_never_overwritten(fitted_run, case_dir, tmp
         (["predict", fitted_run, data, "--out", data, "--force"], "input data file"),
         (["predict", fitted_run, data, "--out", tmp_path], "is a folder"),
         (["export", fitted_run, "--format", "onnx", "--out", fitted_run / "export"], "inside the run folder"),
-        (["fit", data, "--out", fitted_run, "--no-blackbox"], "--force"),
-        (["fit", data, "--out", other, "--force", "--no-blackbox"], "not a phvehicle run folder"),
-        (["fit", data, "--out", other / "mine.txt", "--force", "--no-blackbox"], "not a folder"),
-        (["fit", data, "--out", data.parent, "--force", "--no-blackbox"], "not a phvehicle run folder"),
+        (["fit", data, "--out", fitted_run, "--set", "blackbox=false"], "--force"),
+        (["fit", data, "--out", other, "--force", "--set", "blackbox=false"], "not a phvehicle run folder"),
+        (["fit", data, "--out", other / "mine.txt", "--force", "--set", "blackbox=false"], "not a folder"),
+        (["fit", data, "--out", data.parent, "--force", "--set", "blackbox=false"], "not a phvehicle run folder"),
     ]
     for argv, pattern in cases:
         o = cli(argv, capsys)
@@ -56,7 +56,7 @@ def test_unwritable_output_gives_a_clear_error(fitted_run, case_dir, tmp_path, c
     data = case_dir["clean"][0]
     blocker = tmp_path / "a_file"
     blocker.write_text("")
-    for argv in (["fit", data, "--out", blocker / "run", "--no-blackbox"],
+    for argv in (["fit", data, "--out", blocker / "run", "--set", "blackbox=false"],
                  ["predict", fitted_run, data, "--out", blocker / "p.csv"],
                  ["export", fitted_run, "--format", "json", "--out", blocker / "x"],
                  ["simulate", "--out", blocker / "sim", "--minutes", "1"]):
@@ -74,7 +74,7 @@ def test_unwritable_output_gives_a_clear_error(fitted_run, case_dir, tmp_path, c
     assert o.rc == 2 and "p.csv: cannot write (Permission denied)" in o.err, o.err
     monkeypatch.undo()
     monkeypatch.setattr(Path, "mkdir", denied)
-    o = cli(["fit", data, "--out", tmp_path / "ro" / "run", "--no-blackbox"], capsys)
+    o = cli(["fit", data, "--out", tmp_path / "ro" / "run", "--set", "blackbox=false"], capsys)
     assert o.rc == 2 and "cannot create the run folder (Permission denied)" in o.err, o.err
 
 

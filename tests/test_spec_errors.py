@@ -50,7 +50,7 @@ def test_model_spec_errors_name_the_key(name, case_dir, tmp_path, capsys):
     spec.write_bytes(text if isinstance(text, bytes) else text.encode())
     data = case_dir["clean"][0]
     for argv in (["model", "show", "--model", spec], ["inspect", data, "--model", spec],
-                 ["fit", data, "--model", spec, "--out", tmp_path / "r", "--no-blackbox"]):
+                 ["fit", data, "--model", spec, "--out", tmp_path / "r", "--set", "blackbox=false"]):
         o = cli(argv, capsys)
         msg = assert_bad_input(o, spec, None, None, pattern)
         assert len(msg) < 400

@@ -292,7 +292,7 @@ def test_an_early_selection_at_the_paper_rate_points_at_residual_lr_auto():
     from phvehicle.training.pipeline import selection_warning
 
     text = selection_warning(4, 180, "paper")
-    assert text is not None and "epoch 4 of 180" in text and "--residual-lr auto" in text
+    assert text is not None and "epoch 4 of 180" in text and "--set residual_lr=auto" in text
     assert selection_warning(9, 180, "paper") is not None and selection_warning(10, 180, "paper") is None
     assert selection_warning(0, 180, "paper") is None
     assert selection_warning(9, 540, "paper") is not None and selection_warning(28, 540, "paper") is None

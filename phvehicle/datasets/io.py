@@ -79,7 +79,7 @@ def load_drive(
         dt=DT,
         absent=frozenset(declared | missing) - {"acc"},  # a derived acc is in the frame (acc_source)
         official_split=len(pieces[0].frame) if official else None,
-        truth=_read_truth(root if root.is_dir() else root.parent),
+        truth=read_truth(root if root.is_dir() else root.parent),
         notes=notes,
         conversions=[c for p in pieces for c in p.conversions],
         trips=trips,
@@ -161,7 +161,8 @@ def _concat(pieces: list[_Piece]) -> tuple[pd.DataFrame, list[Trip]]:
     return frame, trips
 
 
-def _read_truth(folder: Path) -> dict[str, Any] | None:
+def read_truth(folder: Path) -> dict[str, Any] | None:
+    """The simulator's truth.json of a drive's folder (docs/simulator.md), or None where there is none."""
     path = folder / TRUTH_FILE
     if not path.is_file():
         return None

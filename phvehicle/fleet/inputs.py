@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,6 +13,7 @@ from phvehicle.datasets.schema import DataError
 
 REQUIRED = ("vehicle", "path")
 OPTIONAL = ("mass_kg", "columns", "model", "notes", "reference")
+SIMULATED = "fleet.json"  # the layout `phvehicle simulate --vehicles --trips` writes
 VEHICLE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 TRUE_WORDS, FALSE_WORDS = {"1", "true", "yes", "y"}, {"", "0", "false", "no", "n"}
 
@@ -37,26 +39,51 @@ class Vehicle:
 
 
 def read_inputs(source: Path) -> list[Vehicle]:
-    """Vehicles from a manifest CSV file or from a folder of per-vehicle sub-folders."""
+    """Vehicles from a manifest CSV file, a simulated fleet's fleet.json, or a folder of per-vehicle
+    sub-folders (one holding a fleet.json reads as that file)."""
     source = Path(source)
     if source.is_dir():
-        return _from_folder(source)
+        return _from_simulation(source / SIMULATED) if (source / SIMULATED).is_file() else _from_folder(source)
     if source.is_file():
-        return _from_manifest(source)
+        return _from_simulation(source) if source.suffix.lower() == ".json" else _from_manifest(source)
     raise DataError(f"{source}: no such manifest file or folder")
+
+
+def _from_simulation(path: Path) -> list[Vehicle]:
+    """The vehicles of `phvehicle simulate --vehicles K --trips N`: vehicle-KK/trip-NNN/drive.csv, fitted at the
+    car's nominal mass (each trip's payload is what the fleet estimates; its truth is beside it)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        vehicles = []
+        for veh in data["vehicles"]:
+            name = f"vehicle-{int(veh['vehicle']):02d}"
+            trips = tuple(Trip(path.parent / t["file"]) for t in veh["trips"])
+            mass = veh.get("car", {}).get("nominal_mass_kg", data.get("nominal_mass_kg"))
+            vehicles.append(Vehicle(name, trips, float(mass) if mass is not None else None, folder=path.parent / name))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise DataError(f"{path}: not a readable fleet.json ({exc})") from None
+    except (KeyError, TypeError) as exc:
+        raise DataError(f"{path}: not a fleet.json of `phvehicle simulate --vehicles --trips` (missing {exc})") from None
+    missing = [t.path for v in vehicles for t in v.trips if not t.path.is_file()]
+    if missing:
+        raise DataError(f"{path}: {len(missing)} trip file(s) it lists are missing, first {missing[0]}")
+    if not vehicles:
+        raise DataError(f"{path}: lists no vehicle")
+    return vehicles
 
 
 def _from_folder(root: Path) -> list[Vehicle]:
     vehicles = []
     for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        files = log_files(sub)
+        # a vehicle's trips as CSV files, or one trip per sub-folder (vehicle/trip-NNN/drive.csv)
+        files = log_files(sub) or [f for d in sorted(p for p in sub.iterdir() if p.is_dir()) for f in log_files(d)]
         if not files:
             continue
         _check_name(sub.name, f"{sub}: folder name")
         vehicles.append(Vehicle(sub.name, tuple(Trip(f) for f in files), folder=sub))
     if not vehicles:
         raise DataError(f"{root}: no sub-folder holds a *.csv trip; a fleet folder has one sub-folder per vehicle "
-                        "with one CSV file per trip (or give a manifest CSV)")
+                        "with one CSV file (or one trip folder) per trip, or a fleet.json (or give a manifest CSV)")
     return vehicles
 
 

@@ -42,6 +42,10 @@ def vehicle_row(name: str, trips: list[dict[str, Any]], metrics: dict[str, Any])
     row.update(_uncertainties(metrics))
     payload = [t["payload_kg"] for t in trips if t.get("payload_kg") is not None and np.isfinite(t["payload_kg"])]
     row["payload_spread_kg"] = float(np.std(payload)) if len(payload) > 1 else None
+    for key in ("A_N_true", "C_N_per_mps2_true"):  # simulated trips: the truth, averaged over the vehicle's trips
+        known = [t[key] for t in trips if t.get(key) is not None]
+        if known:
+            row[key] = float(np.mean(known))
     row["warnings"] = len(metrics.get("warnings", []))
     row["first_warning"] = (metrics.get("warnings") or [""])[0]
     row["fit_seconds"] = metrics["timings_s"]["total"]

@@ -16,9 +16,9 @@ from phvehicle.fleet.inputs import read_inputs
 from phvehicle.fleet.progress import FleetProgress
 from phvehicle.fleet.rows import error_row
 from phvehicle.fleet.task import ROWS_DIR, VehicleJob, completed, fingerprint, job_options, run_folder
-from phvehicle.models.spec import parse_bound, parse_mass_factor
+from phvehicle.api import VehicleModel
 from phvehicle.report.run import RunError, check_out_dir
-from phvehicle.training.config import TrainConfig
+from phvehicle.training.presets import DEFAULT_PRESET
 
 Log = Callable[[str], None]
 
@@ -38,10 +38,9 @@ class FleetSummary:
 
 
 def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler: str | None = None,
-              model: Path | None = None, mass_kg: float | None = None, residual_bound: str | None = None,
-              mass_factor: str | None = None, columns: str | None = None,
-              config: TrainConfig | None = None, blackbox: bool = True, drop_invalid: bool = False,
-              resample: bool = False, force: bool = False, quiet: bool = False, children: bool = False,
+              model: Path | None = None, mass_kg: float | None = None, columns: str | None = None,
+              preset: str = DEFAULT_PRESET, settings: dict[str, Any] | None = None, seed: int | None = None,
+              drop_invalid: bool = False, force: bool = False, quiet: bool = False, children: bool = False,
               log: Log | None = None) -> FleetSummary:
     """Identify every vehicle of `source` into `out`; complete vehicles are skipped unless `force`.
 
@@ -55,19 +54,13 @@ def run_fleet(source: Path, out: Path, *, workers: int | None = None, scheduler:
         raise RunError("--workers sizes the embedded LocalCluster; with --scheduler the cluster's own workers run")
     if workers is not None and workers < 1:
         raise RunError(f"--workers must be >= 1, got {workers}")
-    cfg = config or TrainConfig()
-    if residual_bound is not None:  # a bad bound is refused before anything is read or written
-        parse_bound(residual_bound)
-    if mass_factor is not None:
-        parse_mass_factor(mass_factor)
+    # a bad preset, model or setting is refused before anything is read or written
+    VehicleModel(mass_kg=mass_kg, preset=preset, model=model, seed=seed, settings=settings).resolve()
     vehicles = read_inputs(source)
     out = check_out_dir(out)
     _check_fleet_dir(out)
-    options = {"columns": columns, "model": str(model) if model else None, "mass_kg": mass_kg,
-               "residual_bound": None if residual_bound is None else str(residual_bound), "config": cfg,
-               "blackbox": blackbox, "drop_invalid": drop_invalid, "resample": resample}
-    if mass_factor is not None:  # only when given: the fingerprints of folders fitted without it stay valid
-        options["mass_factor"] = str(mass_factor)
+    options = {"columns": columns, "model": str(model) if model else None, "mass_kg": mass_kg, "preset": preset,
+               "settings": dict(settings or {}), "seed": seed, "drop_invalid": drop_invalid}
     with _locked(out):
         _remove_stale_staging(out)
         stored: dict[str, dict[str, Any]] = {}

@@ -13,12 +13,11 @@ import multiprocessing
 import os
 import socket
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from phvehicle.fleet.inputs import Vehicle
-from phvehicle.training.config import TrainConfig
 
 ROWS_DIR = ".fleet"
 
@@ -30,16 +29,14 @@ class VehicleJob:
     columns: str | None
     model: str | None
     mass_kg: float | None
-    residual_bound: str | None  # --residual-bound: overrides every vehicle's [residual] bound_mps2
-    config: TrainConfig
-    blackbox: bool
+    preset: str
+    settings: dict[str, Any]  # --set KEY=VALUE, for every vehicle
+    seed: int | None
     drop_invalid: bool
-    resample: bool
     force: bool
     threads: int
     children: bool | None  # in-fit child processes: None = where the worker process may start them
     fingerprint: str
-    mass_factor: str | None = None  # --mass-factor: overrides every vehicle's [vehicle] mass_factor
 
 
 def run_folder(out: str | Path, vehicle: str) -> Path:
@@ -104,8 +101,7 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     from phvehicle.fleet.loading import load_vehicle
     from phvehicle.fleet.rows import vehicle_row
     from phvehicle.fleet.trips import trip_rows
-    from phvehicle.models.spec import DEFAULT_SPEC, load_spec
-    from phvehicle.report.fitrun import fit_into_run
+    from phvehicle.api import VehicleModel
     from phvehicle.report.run import clean
 
     v = job.vehicle
@@ -114,31 +110,22 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
         return done
     torch.set_num_threads(job.threads)
     _stop_worker_profiler()
-    spec_path = v.model or (Path(job.model) if job.model else DEFAULT_SPEC)
-    spec = load_spec(spec_path)
-    mass = v.mass_kg if v.mass_kg is not None else job.mass_kg
-    if mass is not None:
-        spec = spec.with_mass(mass)
-    if job.residual_bound is not None:
-        spec = spec.with_bound(job.residual_bound)
-    if job.mass_factor is not None:
-        spec = spec.with_mass_factor(job.mass_factor)
-    drive, ranges = load_vehicle(v, job.columns, drop_invalid=job.drop_invalid, resample=job.resample)
+    model = VehicleModel(mass_kg=v.mass_kg if v.mass_kg is not None else job.mass_kg, preset=job.preset,
+                         model=v.model or (Path(job.model) if job.model else None), seed=job.seed,
+                         settings=job.settings)
+    drive, ranges = load_vehicle(v, job.columns, drop_invalid=job.drop_invalid)
     children = job.children
     if children is None:
         children = not multiprocessing.current_process().daemon
-    out: dict[str, Any] = {}
-
-    def rows(result: Any, metrics: dict[str, Any]) -> None:
-        trips = trip_rows(result, ranges, v.name)
-        row = vehicle_row(v.name, trips, metrics)
-        row["in_fit_children"] = bool(children)
-        row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
-        out.update(clean({"row": row, "trips": trips, "fingerprint": job.fingerprint}))
-        write_text_atomic(rows_file(job.out, v.name), json.dumps(out, allow_nan=False) + "\n")
-
-    fit_into_run(drive, spec, spec_path, job.config, run_folder(job.out, v.name), force=job.force,
-                 blackbox=job.blackbox, parallel=children, t_start=t0, before_publish=rows)
+    model.fit(drive, parallel=children, t_start=t0)
+    trips = trip_rows(model.result_, ranges, v.name)
+    row = vehicle_row(v.name, trips, model.metrics_)
+    row["in_fit_children"] = bool(children)
+    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    out: dict[str, Any] = clean({"row": row, "trips": trips, "fingerprint": job.fingerprint})
+    # the rows before the run folder: a worker lost in between leaves no published run, so a retry refits
+    write_text_atomic(rows_file(job.out, v.name), json.dumps(out, allow_nan=False) + "\n")
+    model.save(run_folder(job.out, v.name), force=job.force)
     out["row"]["task_seconds"] = time.perf_counter() - t0
     out["row"]["task_cpu_seconds"] = time.process_time() - c0  # the worker process's CPU: load-independent
     return out
@@ -175,5 +162,4 @@ def _one_line(exc: BaseException) -> str:
 
 def job_options(job_kwargs: dict[str, Any]) -> dict[str, Any]:
     """The options part of the fingerprint (JSON-able)."""
-    cfg = job_kwargs["config"]
-    return {k: (asdict(cfg) if k == "config" else v) for k, v in job_kwargs.items()}
+    return dict(job_kwargs)

@@ -58,6 +58,7 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
             "val_windows": int(val.sum()),
             "rmse_all": ev.rmse(sub["a_hat"], prep.acc_bar[e]),
             "outside_training_range": float(outside[pick].mean()) if outside is not None and pick.any() else None,
+            **trip_truth(t.file),
         })
     dm, label = payloads(gains, [t.reference for t in trips], result.spec.mass, [r["km"] for r in rows],
                          float(np.mean(gamma)) if gamma.size else 1.0)
@@ -65,6 +66,23 @@ def trip_rows(result: FitResult, trips: list[TripRange], vehicle: str) -> list[d
         row.update({"drive_gain_ratio": g.gain, "drive_gain_ratio_se": _se(g.replicates), **d,
                     "payload_reference": label})
     return rows
+
+
+TRUTH_KEYS = {"payload_kg": "payload_kg_true", "road_load_A_N": "A_N_true",
+              "road_load_C_N_per_mps2": "C_N_per_mps2_true"}
+
+
+def trip_truth(file: str) -> dict[str, Any]:
+    """The simulator's truth of a trip (payload, road load) where its truth.json describes it alone: the
+    trip is the only log of its folder (the layout `simulate --vehicles --trips` writes); else nothing."""
+    from pathlib import Path
+
+    from phvehicle.datasets.compressed import log_files
+    from phvehicle.datasets.io import read_truth
+
+    folder = Path(file).parent
+    truth = read_truth(folder) if len(log_files(folder)) == 1 else None
+    return {name: truth[key] for key, name in TRUTH_KEYS.items() if truth and key in truth}
 
 
 def _b_star(result: FitResult, b: TripBias | None, n_trips: int) -> dict[str, Any]:

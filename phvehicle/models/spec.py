@@ -45,6 +45,7 @@ MAX_PEDAL_KNOTS = 4  # each knot adds one n_h-tap kernel per gear
 MAX_GATE_SPEED = 5.0  # m/s: the brake's motion gate is a standstill detector, not a speed schedule
 
 AUTO = "auto"
+PROTOCOL_TABLE = "protocol"  # a model file may carry the training protocol too (training/presets.py)
 # Keys that accept "auto" (their default): `resolve.resolve_spec` fills them from the channels a drive has.
 # Until then they hold the placeholder below, the paper's full model (what `model show` displays).
 AUTO_KEYS = frozenset({"drive.enabled", "drive.gears", "drive.regen", "drive.pedal_map", "drive.pedal_knots", "drive.pedal_power",
@@ -269,19 +270,23 @@ def _replace(spec: ModelSpec, **changes: Any) -> ModelSpec:
     return ModelSpec(**values)
 
 
-def load_spec(path: str | Path | None = None) -> ModelSpec:
-    """Read and validate a TOML model description (default: the packaged default.toml)."""
-    path = Path(path) if path is not None else DEFAULT_SPEC
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML of a model file; a SpecError names the file otherwise."""
     name = str(path)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SpecError(f"{name}: model file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError(f"{name}: cannot read model file ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{name}: invalid TOML: {exc}") from None
-    return spec_from_dict(raw, name)
+
+
+def load_spec(path: str | Path | None = None) -> ModelSpec:
+    """Read and validate a TOML model description (default: the packaged default.toml)."""
+    path = Path(path) if path is not None else DEFAULT_SPEC
+    return spec_from_dict(read_toml(path), str(path))
 
 
 def spec_from_dict(raw: dict[str, Any], source: str = "<dict>") -> ModelSpec:
@@ -290,6 +295,8 @@ def spec_from_dict(raw: dict[str, Any], source: str = "<dict>") -> ModelSpec:
     sections: dict[str, Any] = {}
     auto = set(AUTO_KEYS)
     for section, table in raw.items():
+        if section == PROTOCOL_TABLE:  # the training protocol's settings (training/presets.py), not the model's
+            continue
         if section not in known:
             raise SpecError(f"{source}: unknown table [{section}]; known: {', '.join(known)}")
         if not isinstance(table, dict):
@@ -459,14 +466,14 @@ def check_drive(spec: ModelSpec, drive: Drive, gears_seen: set[int] | None = Non
             )
 
 
-def _toml_value(value: Any) -> str:
+def toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return "[" + ", ".join(toml_value(v) for v in value) + "]"
 
 
 def spec_to_toml(spec: ModelSpec, header: str = "") -> str:
@@ -477,5 +484,5 @@ def spec_to_toml(spec: ModelSpec, header: str = "") -> str:
         lines += ["", f"[{section}]"]
         for f in fields(table):
             key = f"{section}.{f.name}"
-            lines.append(f"{f.name} = {_toml_value(AUTO if key in spec.auto else getattr(table, f.name))}")
+            lines.append(f"{f.name} = {toml_value(AUTO if key in spec.auto else getattr(table, f.name))}")
     return "\n".join(lines).lstrip("\n") + "\n"

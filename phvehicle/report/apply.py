@@ -74,9 +74,13 @@ def _outside_warning(flag: np.ndarray) -> list[str]:
             "training range: the model extrapolates there (column flag_outside_training_range)"]
 
 
-def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
+def _run(root: str | Path | LoadedRun) -> LoadedRun:
+    return root if isinstance(root, LoadedRun) else load_run(root)
+
+
+def evaluate_run(root: str | Path | LoadedRun, drive: Drive) -> dict[str, Any]:
     """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive."""
-    run = load_run(root)
+    run = _run(root)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     warnings += _target_warnings(run, drive)
@@ -99,9 +103,16 @@ def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     }
 
 
-def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, list[str]]:
+def predict_run(root: str | Path | LoadedRun, drive: Drive, out_csv: Path) -> tuple[int, list[str]]:
     """Per sample: time, a_hat, a_fir and every channel force [N]; written atomically."""
-    run = load_run(root)
+    table, warnings = prediction_table(_run(root), drive)
+    write_text(out_csv, table.to_csv(index=False, float_format="%.6g", lineterminator="\n"))
+    return len(table), warnings
+
+
+def prediction_table(run: LoadedRun, drive: Drive, with_index: bool = False) -> tuple:
+    """(table, warnings) of `predict`: one row per sample with a full history window; `with_index` adds the
+    rows' sample indices in the prepared drive and its length: (table, warnings, ends, n)."""
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     warnings += _target_warnings(run, drive)
@@ -120,5 +131,22 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
         "flag_unfitted_gear": flag.astype(int),
         "flag_outside_training_range": outside.astype(int),
     })
-    write_text(out_csv, table.to_csv(index=False, float_format="%.6g", lineterminator="\n"))
-    return len(table), warnings
+    return (table, warnings, ends, prep.drive.n) if with_index else (table, warnings)
+
+
+def free_run_speed(run: LoadedRun, drive: Drive, v0: float | None = None) -> np.ndarray:
+    """Closed-loop speed under the drive's commands (models/freerun.py), per contiguous stretch of windows
+    from its measured initial speed, the first from `v0` (its history held at v0); NaN outside."""
+    from phvehicle.models.freerun import free_run
+
+    prep, ends = _prepared(run, drive)
+    series = dict(prep.series())
+    if v0 is not None:
+        if not (np.isfinite(v0) and v0 >= 0):
+            raise ValueError(f"v0 must be a speed >= 0 m/s, got {v0}")
+        v = np.array(series["vel"], dtype=np.float64)
+        v[: int(ends[0]) + 1] = v0
+        series["vel"] = v
+    out = np.full(prep.drive.n, np.nan)
+    out[ends] = free_run(run.model, series, ends, prep.drive.dt).v
+    return out

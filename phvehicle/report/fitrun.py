@@ -24,6 +24,7 @@ from phvehicle.training.config import TrainConfig
 from phvehicle.training.identifiability import WIDTH_FRACTION
 from phvehicle.training.nnfit import Progress
 from phvehicle.training.pipeline import FitResult, fit
+from phvehicle.training.presets import Protocol
 from phvehicle.training.stage1 import MIN_GEAR_WINDOWS
 
 Log = Callable[[str], None]
@@ -133,12 +134,14 @@ def uncertainty_block(result: FitResult, confound: str | None) -> dict[str, Any]
 def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: Path, *, force: bool = False,
                  file_label: str | None = None, blackbox: bool = True, parallel: bool = True,
                  log: Log | None = None, progress: Progress | None = None, t_start: float | None = None,
-                 before_publish: Callable[[FitResult, dict[str, Any]], None] | None = None
-                 ) -> tuple[FitResult, dict[str, Any]]:
+                 before_publish: Callable[[FitResult, dict[str, Any]], None] | None = None,
+                 preset: str | None = None, protocol: Protocol | None = None) -> tuple[FitResult, dict[str, Any]]:
     """What `phvehicle fit` does after loading: identify `drive` and publish the run folder `out`
     atomically (staged, `metrics.json` last). `before_publish(result, metrics)` runs inside the staging
-    step, so its own output and the run folder appear together or not at all."""
+    step, so its own output and the run folder appear together or not at all. `model/resolved.toml`
+    holds the resolved spec and the `[protocol]` (`protocol`, or the one `cfg` and `blackbox` give)."""
     say = log or (lambda m: None)
+    protocol = protocol if protocol is not None else Protocol.from_config(cfg, blackbox)
     t_start = time.perf_counter() if t_start is None else t_start
     with staged_run(out, force) as paths:
         result = fit(drive, spec, cfg, log=say, progress=progress, blackbox=blackbox, parallel=parallel)
@@ -150,16 +153,20 @@ def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: 
                             "train": len(result.ends.train), "val": len(result.ends.val)},
                 "min_speed_mps": cfg.min_speed_mps, "model_spec": str(spec_path), "mass_kg": spec.mass,
                 "acc_source": result.prep.drive.acc_source}
-        spec_text = spec_to_toml(result.spec, f"model spec resolved from {spec_path} for {data['file']}\n"
-                                 "\"auto\" keys decided by the data (docs/model.md)")
-        metrics = write_fit_run(result, paths, data=data, spec_text=spec_text, log=say, t_start=t_start)
+        spec_text = spec_to_toml(result.spec, f"model spec resolved from {spec_path} for {data['file']}"
+                                 + (f" (preset {preset})" if preset else "") + "\n"
+                                 "\"auto\" keys decided by the data (docs/model.md); `phvehicle fit DATA --model "
+                                 "THIS_FILE` refits the same run\n" + "".join(f"decided: {n}\n" for n in result.notes))
+        spec_text += "\n" + protocol.to_toml()
+        metrics = write_fit_run(result, paths, data=data, spec_text=spec_text, log=say, t_start=t_start,
+                                preset=preset)
         if before_publish is not None:
             before_publish(result, metrics)
     return result, metrics
 
 
 def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], spec_text: str,
-                  log: Log | None = None, t_start: float | None = None) -> dict[str, Any]:
+                  log: Log | None = None, t_start: float | None = None, preset: str | None = None) -> dict[str, Any]:
     """Evaluate, export and report `result` into `paths` (a staging folder); returns the metrics."""
     say = log or (lambda m: None)
     prep, ends, vm = result.prep, result.ends, result.model
@@ -220,6 +227,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     timings.update({"evaluation": t_eval, "export": t_export, "figures": t_report})
     metrics: dict[str, Any] = {
         "phvehicle_version": _version(),
+        "preset": preset,
         "data": data,
         "bias": {k: v for k, v in summary(prep).items()
                  if k in ("bias_b_star", "vel_rmse_raw", "vel_drift_raw", "vel_rmse_corrected", "vel_drift_corrected",

@@ -46,7 +46,8 @@ def load_run(root: str | Path) -> LoadedRun:
     state = read_json(paths.state)
     if state.get("format") != "phvehicle-run-1":
         raise RunError(f"{paths.state}: unknown run format {state.get('format')!r}")
-    spec = load_spec(paths.spec).with_mass(float(state["mass_kg"]))
+    spec_file = paths.spec if paths.spec.exists() else paths.model / "spec.toml"  # spec.toml: runs before 0.2
+    spec = load_spec(spec_file).with_mass(float(state["mass_kg"]))
     if not spec.resolved:
         raise RunError(f"{paths.spec}: keys {sorted(spec.auto)} are \"auto\"; a run stores its resolved spec "
                        "(written by an older phvehicle? fit again)")

@@ -58,7 +58,7 @@ class RunPaths:
 
     @property
     def spec(self) -> Path:
-        return self.model / "spec.toml"
+        return self.model / "resolved.toml"
 
     @property
     def export(self) -> Path:

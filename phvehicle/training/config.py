@@ -60,13 +60,13 @@ class TrainConfig:
         from phvehicle.training.unlogged import MODES
 
         if self.brake_mask not in MODES:
-            raise ValueError(f"--brake-mask {self.brake_mask!r}: expected one of {', '.join(MODES)}")
+            raise ValueError(f"brake_mask {self.brake_mask!r}: expected one of {', '.join(MODES)}")
         from phvehicle.datasets.accframe import FRAMES
         from phvehicle.datasets.splits import parse_split
 
         object.__setattr__(self, "split", str(parse_split(self.split)))
         if self.acc_frame not in FRAMES:
-            raise ValueError(f"--acc-frame {self.acc_frame!r}: expected one of {', '.join(FRAMES)}")
+            raise ValueError(f"acc_frame {self.acc_frame!r}: expected one of {', '.join(FRAMES)}")
         if self.acc_lag not in ("auto", "off"):
             try:
                 float(self.acc_lag)
@@ -78,7 +78,7 @@ class TrainConfig:
             except ValueError:
                 lr = float("nan")
             if not (0 < lr <= 1.0):
-                raise ValueError(f"--residual-lr {self.residual_lr!r}: expected paper, auto or a learning rate in (0, 1]")
+                raise ValueError(f"residual_lr {self.residual_lr!r}: expected paper, auto or a learning rate in (0, 1]")
             object.__setattr__(self, "lr", lr)
         for name in ("max_epochs", "batch", "gradient_epochs", "blackbox_epochs"):
             if getattr(self, name) < 1:

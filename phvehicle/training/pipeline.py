@@ -293,16 +293,16 @@ def _select(spec: ModelSpec, prep: Prepared, ends: Ends, series: dict[str, np.nd
 def selection_warning(selected: int, max_epochs: int, residual_lr: str) -> str | None:
     """The warning of a selected epoch at either end of the budget (None in between, and for 0, the rejected
     residual, which has its own): in the last CENSORED_FRACTION the monitor loss was still falling, so
-    `--epochs`; in the first EARLY_FRACTION at the paper's rate it rose and stayed up, so `--residual-lr auto`,
+    `--set epochs=N`; in the first EARLY_FRACTION at the paper's rate it rose and stayed up, so `--set residual_lr=auto`,
     which also runs the selection at Adam's default rate, on the monitor alone."""
     if selected >= CENSORED_FRACTION * max_epochs:
         return (f"the residual's epoch selection chose epoch {selected} of its {max_epochs}: the monitor loss was "
-                "still falling at the end of the budget, so the residual stopped before its monitor optimum; --epochs "
-                "sets a longer budget (docs/diagnostics.md, selected_epoch)")
+                "still falling at the end of the budget, so the residual stopped before its monitor optimum; --set "
+                "epochs=N sets a longer budget (docs/diagnostics.md, selected_epoch)")
     if residual_lr != "paper" or not 0 < selected <= EARLY_FRACTION * max_epochs:
         return None
     return (f"the residual's epoch selection chose epoch {selected} of {max_epochs} at the paper's rate: the monitor "
-            "loss rose after it and did not return below it within the patience; --residual-lr auto also runs the "
+            "loss rose after it and did not return below it within the patience; --set residual_lr=auto also runs the "
             f"selection at Adam's default {ADAM_DEFAULT_LR:g} and keeps the rate with the lower monitor loss "
             "(docs/equations.md, Section 4 protocol)")
 
@@ -310,7 +310,7 @@ def selection_warning(selected: int, max_epochs: int, residual_lr: str) -> str |
 def _choose_residual(spec: ModelSpec, bounds: tuple[float, ...], cfg: TrainConfig, prep: Prepared, ends: Ends,
                      series: dict[str, np.ndarray], values_fit: dict[str, np.ndarray], z: FeatureMap,
                      progress: Progress | None) -> tuple[ModelSpec, TrainConfig, tuple[History, int, float], list[str], list[dict]]:
-    """`[residual] bound_mps2 = "auto"` and `--residual-lr auto`: the epoch selection run once per candidate
+    """`[residual] bound_mps2 = "auto"` and `residual_lr = "auto"`: the epoch selection run once per candidate
     bound B and learning rate, and the pair whose selected epoch has the lowest monitor loss kept (ties and a
     rejected residual: the smaller, the paper's 0.45 and 2e-4). The monitor windows decide, as they decide
     the epoch; validation is never read."""
@@ -330,7 +330,7 @@ def _choose_residual(spec: ModelSpec, bounds: tuple[float, ...], cfg: TrainConfi
                      f"and 0.45 x this backbone's fit RMSE / 0.1087; monitor loss at the selected epoch {losses})")
     if len(cfg.lr_candidates()) > 1:
         losses = ", ".join(f"lr = {r[2]:g}: {r[0]:.5f} (epoch {r[5][1]})" for r in runs if r[1] == b)
-        notes.append(f"residual learning rate {lr:g} (--residual-lr auto: chosen on the monitor segment among the "
+        notes.append(f"residual learning rate {lr:g} (residual_lr = auto: chosen on the monitor segment among the "
                      f"paper's {cfg.lr:g} and Adam's default {ADAM_DEFAULT_LR:g}; monitor loss at the selected epoch {losses})")
     return trial, chosen, selection, notes, table
 
