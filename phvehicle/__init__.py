@@ -14,6 +14,7 @@ _PUBLIC = {
     "VehicleModel": ("phvehicle.api", "VehicleModel"),
     "NotFittedError": ("phvehicle.api", "NotFittedError"),
     "load_drive": ("phvehicle.datasets.io", "load_drive"),
+    "inspect_drive": ("phvehicle.api", "inspect_drive"),
     "simulate": ("phvehicle.datasets.simulator", "simulate"),
     "DataError": ("phvehicle.datasets.schema", "DataError"),
     "SpecError": ("phvehicle.models.spec", "SpecError"),

@@ -252,6 +252,49 @@ class VehicleModel:
         return writer(export.inference_model(run.model, workspace=out), out)
 
 
+def inspect_drive(data: DriveLike, columns: Mapping[str, str] | str | None = None, *, split: str = "auto",
+                  acc_frame: str = "auto", smoothing_m: float | None = None) -> dict[str, Any]:
+    """What `phvehicle inspect --json` prints: format, channels, trips, splits, bias b* (eq. 35), grade, the
+    1.25 s window inconsistency; `smoothing_m` defaults to the spec's `[grade] smoothing_m`."""
+    from phvehicle.datasets.preprocessing import prepare, summary
+    from phvehicle.models.spec import load_spec
+
+    drive = as_drive(data, columns)
+    smoothing_m = load_spec().grade.smoothing_m if smoothing_m is None else smoothing_m
+
+    v = drive.column("vel")
+    if not np.any(v > 0):
+        from phvehicle.datasets.schema import DataError
+
+        raise DataError(f"{drive.source}: column 'vel': the vehicle never moves (speed 0 in all {drive.n} rows); "
+                        "there is no distance to split and no dynamics to identify")
+    prep = prepare(drive, smoothing_m, require_splits=False, split=split, acc_frame=acc_frame)
+    out: dict[str, Any] = {
+        "source": drive.source,
+        "format": drive.format,
+        "n_samples": drive.n,
+        "sample_rate_hz": 1.0 / drive.dt,
+        "duration_s": drive.n * drive.dt,
+        "segments": int(drive.frame["segment"].nunique()),
+        "gears": sorted(int(g) for g in np.unique(drive.column("gear"))) if drive.has("gear") else [],
+        "channels": sorted(drive.present),
+        "gear_source": drive.gear_source,
+        "acc_source": drive.acc_source,
+        "gear_ratios_rpm_per_mps": {str(g): r for g, r in drive.gear_ratios.items()},
+        "engine_steps": 0 if prep.engine_step is None else int(np.count_nonzero(prep.engine_step)),
+        "conversions": sorted({c.describe() for c in drive.conversions}),
+        "trips": [{"file": t.source, "samples": t.stop - t.start,
+                   "segments": int(drive.frame["segment"].iloc[t.start:t.stop].nunique())} for t in drive.trip_list()],
+        "speed_range_mps": [float(v.min()), float(v.max())],
+        "absent_columns": sorted(drive.absent),
+        "has_truth": drive.has_truth,
+        "official_split": drive.official_split,
+    }
+    out.update(summary(prep))
+    out["notes"] = list(drive.notes) + list(prep.warnings)
+    return out
+
+
 def _literal(value: Any) -> str:
     """A Python value as the text `--set` reads (TOML literal)."""
     from phvehicle.models.spec import toml_value
@@ -267,4 +310,4 @@ def _stderr(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-__all__ = ["VehicleModel", "NotFittedError", "as_drive", "load_drive"]
+__all__ = ["VehicleModel", "NotFittedError", "as_drive", "inspect_drive", "load_drive"]

@@ -89,45 +89,6 @@ def _simulate_fleet(args: argparse.Namespace, out: Path, t0: float) -> int:
     return 0
 
 
-def inspect_summary(drive: Any, smoothing_m: float, split: str = "auto", acc_frame: str = "auto") -> dict[str, Any]:
-    """The `inspect --json` object."""
-    import numpy as np
-
-    from phvehicle.datasets.preprocessing import prepare, summary
-
-    v = drive.column("vel")
-    if not np.any(v > 0):
-        from phvehicle.datasets.schema import DataError
-
-        raise DataError(f"{drive.source}: column 'vel': the vehicle never moves (speed 0 in all {drive.n} rows); "
-                        "there is no distance to split and no dynamics to identify")
-    prep = prepare(drive, smoothing_m, require_splits=False, split=split, acc_frame=acc_frame)
-    out: dict[str, Any] = {
-        "source": drive.source,
-        "format": drive.format,
-        "n_samples": drive.n,
-        "sample_rate_hz": 1.0 / drive.dt,
-        "duration_s": drive.n * drive.dt,
-        "segments": int(drive.frame["segment"].nunique()),
-        "gears": sorted(int(g) for g in np.unique(drive.column("gear"))) if drive.has("gear") else [],
-        "channels": sorted(drive.present),
-        "gear_source": drive.gear_source,
-        "acc_source": drive.acc_source,
-        "gear_ratios_rpm_per_mps": {str(g): r for g, r in drive.gear_ratios.items()},
-        "engine_steps": 0 if prep.engine_step is None else int(np.count_nonzero(prep.engine_step)),
-        "conversions": sorted({c.describe() for c in drive.conversions}),
-        "trips": [{"file": t.source, "samples": t.stop - t.start,
-                   "segments": int(drive.frame["segment"].iloc[t.start:t.stop].nunique())} for t in drive.trip_list()],
-        "speed_range_mps": [float(v.min()), float(v.max())],
-        "absent_columns": sorted(drive.absent),
-        "has_truth": drive.has_truth,
-        "official_split": drive.official_split,
-    }
-    out.update(summary(prep))
-    out["notes"] = list(drive.notes) + list(prep.warnings)
-    return out
-
-
 def cmd_inspect(args: argparse.Namespace) -> int:
     from phvehicle.models.spec import load_spec
 
@@ -135,7 +96,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from phvehicle.datasets.splits import parse_split
 
     parse_split(args.split)  # a bad rule fails before the data is read
-    info = inspect_summary(_load(args), spec.grade.smoothing_m, args.split, args.acc_frame)
+    from phvehicle.api import inspect_drive
+
+    info = inspect_drive(_load(args), split=args.split, acc_frame=args.acc_frame, smoothing_m=spec.grade.smoothing_m)
     if args.json:
         _print_json(info)
         return 0

@@ -157,3 +157,17 @@ def test_docs_api_example_runs_as_written(tmp_path, monkeypatch, capsys):
     exec(compile(python, "docs/api.md", "exec"), {"__name__": "docs_api"})
     assert (tmp_path / "demo_run" / "metrics.json").is_file()
     assert any(p.suffix == ".py" for p in (tmp_path / "demo_export").iterdir())
+
+
+def test_readme_python_example_runs_as_written(tmp_path, monkeypatch):
+    """README.md's 'Use the model in Python': its bash line through the CLI, then its python block."""
+    import shlex
+
+    monkeypatch.chdir(tmp_path)
+    section = (REPO / "README.md").read_text().split("## Use the model in Python", 1)[1].split("\n## ", 1)[0]
+    (bash,) = re.findall(r"^```bash\n(.*?)^```", section, re.M | re.S)
+    (python,) = re.findall(r"^```python\n(.*?)^```", section, re.M | re.S)
+    argv = shlex.split(bash.strip())
+    assert argv[0] == "phvehicle" and main(argv[1:]) == 0
+    exec(compile(python, "README.md", "exec"), {"__name__": "readme"})
+    assert (tmp_path / "demo_run" / "metrics.json").is_file() and any((tmp_path / "demo_export").iterdir())

@@ -40,11 +40,13 @@ def test_the_simulated_folder_is_a_fleet_with_the_truth_beside_the_estimates(sim
     assert "| A true [N] |" in md and "| payload true [kg] |" in md and "vehicle-00/trip-001" not in md.split("## Payload")[0]
 
 
-def test_fleet_json_reads_as_its_folder(simulated, capsys):
-    """The same vehicles and trips from fleet.json: the fleet sees them complete and skips them."""
+def test_fleet_json_reads_as_its_folder(simulated):
+    """The same vehicles and trips from fleet.json: the fleet sees them complete and leaves their runs as they are."""
     sim, out = simulated
+    runs = sorted((out / "vehicles").glob("*/metrics.json"))
+    before = [p.stat().st_mtime_ns for p in runs]
     assert main(["fleet", str(sim / "fleet.json"), "--out", str(out), "--workers", "1", *FAST]) == 0
-    assert "2 complete earlier" in capsys.readouterr().err
+    assert len(runs) == 2 and [p.stat().st_mtime_ns for p in runs] == before
 
 
 def test_a_broken_fleet_json_is_one_line(tmp_path, capsys):
