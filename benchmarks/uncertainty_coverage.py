@@ -52,22 +52,24 @@ def simulated_drive(seed: int, minutes: float, scenario: str | None):
     return Drive(frame, f"simulated seed {seed}, {minutes:g} min", "generic", DT, truth=sim.truth)
 
 
-def stage1_fit(drive):
-    """(setup, infos, regressors, stage-1 result, seconds) as `phvehicle fit` computes the final stage 1."""
+def stage1_fit(drive, replicates: int = 200):
+    """(setup, infos, regressors, stage-1 result, seconds, uncertainty) as `phvehicle fit --bootstrap` computes the
+    final stage 1 and its intervals (robust stage 1, coast-down-equivalent road load, model bias), stage 2 aside."""
     from phvehicle.models.spec import load_spec
-    from phvehicle.training import pipeline, stage1
+    from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
     from phvehicle.training.regressors import backbone_regressors
 
-    cfg = TrainConfig()
+    cfg = TrainConfig(bootstrap_replicates=replicates)
     spec = load_spec(None).with_mass(float(drive.truth["mass_kg"]))  # the user states the mass (--mass)
     s = pipeline._setup(drive, spec, cfg)
     ends = s.ends.train
     infos = {n: i for n, i in s.template.params.items() if i.channel != "residual"}
     regf = lambda e: backbone_regressors(s.spec, s.prep.scales, s.series, e)  # noqa: E731
     t0 = time.perf_counter()
-    res = stage1.solve_lsq_blocks(regf, ends, s.prep.acc_bar[ends], infos, cfg.lambda_fir)
-    return s, infos, regf, res, time.perf_counter() - t0
+    values, res = pipeline._stage1(s.spec, s.prep, ends, cfg, s.template, None)
+    t_fit = time.perf_counter() - t0
+    return s, infos, regf, res, t_fit, pipeline._uncertainty(s.spec, s.prep, ends, cfg, s.template, values, res)
 
 
 def residual_acf(prep, ends, regf, values, cell_m: float = 10.0) -> list[float]:
@@ -90,15 +92,19 @@ def one_route(seed: int, minutes: float, args, blocks: list[float]) -> dict:
     from phvehicle.training import identifiability, uncertainty
 
     drive = simulated_drive(seed, minutes, args.scenario)
-    s, infos, regf, res, t_fit = stage1_fit(drive)
+    s, infos, regf, res, t_fit, u = stage1_fit(drive, args.replicates)
     ends = s.ends.train
-    out: dict = {"minutes": minutes, "stage1_s": t_fit, "blocks": {}}
-    for block_m in blocks:
-        u = uncertainty.stage1_uncertainty(s.spec, s.prep, ends, infos, 3e-5, res.values, regf,
-                                           replicates=args.replicates, block_m=block_m, seed=7)
+    out: dict = {"minutes": minutes, "stage1_s": t_fit, "blocks": {}, "flags": sorted(u.flags),
+                 "with_bias": u.model_bias.get("with_bias", {}), "bias_flags": sorted(u.model_bias.get("flags", {})),
+                 "coastdown": {k: u.coastdown.get(k) for k in ("computed", "intervals", "open_driveline_windows", "flags")}}
+    out["blocks"]["1000.0"] = {"bootstrap_s": u.seconds, **{k: {f: getattr(u.intervals[n], f) for f in FIELDS}
+                                                            for k, n, _ in KEYS if n in u.intervals}}
+    for block_m in [b for b in blocks if b != 1000.0]:
+        w = uncertainty.stage1_uncertainty(s.spec, s.prep, ends, infos, 3e-5, res.values, regf,
+                                           replicates=args.replicates, block_m=block_m, seed=7, weights=res.weights)
         exc = identifiability.excitation(s.prep, ends, s.spec.drive.gears)
-        out["blocks"][str(block_m)] = {"bootstrap_s": u.seconds, "flags": sorted(identifiability.flags(u.intervals, exc)),
-                                       **{k: {f: getattr(u.intervals[n], f) for f in FIELDS} for k, n, _ in KEYS}}
+        out["blocks"][str(block_m)] = {"bootstrap_s": w.seconds, "flags": sorted(identifiability.flags(w.intervals, exc)),
+                                       **{k: {f: getattr(w.intervals[n], f) for f in FIELDS} for k, n, _ in KEYS}}
     if len(blocks) > 1:
         out["acf"] = residual_acf(s.prep, ends, regf, res.values)
     return out
@@ -107,7 +113,7 @@ def one_route(seed: int, minutes: float, args, blocks: list[float]) -> dict:
 def one_seed(seed: int, args) -> dict:
     routes = [one_route(seed, 50.0 + r, args, args.blocks if r == 0 else [1000.0]) for r in range(args.routes)]
     truth = simulated_drive(seed, 1.0, args.scenario).truth
-    return {"seed": seed, "truth": {"A": truth["road_load_A_N"], "C": truth["road_load_C_N_per_mps2"],
+    return {"seed": seed, "scenario": args.scenario, "truth": {"A": truth["road_load_A_N"], "C": truth["road_load_C_N_per_mps2"],
                                     "b_star": truth.get("accel_bias_mps2")}, "routes": routes}
 
 
@@ -159,12 +165,41 @@ def tables(rows: list[dict]) -> str:
         lines += ["", "| lag [m] | " + " | ".join(str(x) for x in ACF_LAGS_M) + " |", "|---|" + "---|" * len(ACF_LAGS_M),
                   "| residual ACF, mean over seeds | " + " | ".join(f"{x:.3f}" for x in acf.mean(axis=0)) + " |",
                   "| max over seeds | " + " | ".join(f"{x:.3f}" for x in acf.max(axis=0)) + " |"]
-    flags = [(r["seed"], x["minutes"], x["blocks"]["1000.0"]["flags"]) for r in rows for x in r["routes"]
-             if x["blocks"]["1000.0"]["flags"]]
+    flags = [(r["seed"], x["minutes"], x["flags"]) for r in rows for x in r["routes"] if x["flags"]]
     lines += ["", f"not-identified flags at 1 km (seed, minutes, names): {flags or 'none'}"]
     t1 = np.mean([x["stage1_s"] for r in rows for x in r["routes"]])
     tb = np.mean([x["blocks"]["1000.0"]["bootstrap_s"] for r in rows for x in r["routes"]])
     lines.append(f"mean wall time: stage 1 {t1:.2f} s, bootstrap (200 replicates, 1 km) {tb:.2f} s")
+    return "\n".join(lines)
+
+
+def honesty_table(rows: list[dict]) -> str:
+    """Per quantity: coverage of the truth by the effective interval, by the interval with model bias and by the
+    coast-down-equivalent one, their mean widths, the flags, and the intervals that miss the truth unflagged."""
+    lines = [f"scenario {rows[0].get('scenario') or 'sedan'}: {len(rows)} vehicles x {len(rows[0]['routes'])} routes", "",
+             "| quantity | cases | effective: coverage, mean width | with model bias: coverage, mean width | "
+             "coast-down: computed, coverage | flagged | speed halves disagree | miss the truth unflagged |",
+             "|---|---|---|---|---|---|---|---|"]
+    for key, name, unit in KEYS[:2]:
+        eff, wb, cdv, flagged, split, miss = [], [], [], 0, 0, 0
+        for r in rows:
+            t = r["truth"][key]
+            for x in r["routes"]:
+                iv = x["blocks"]["1000.0"][key]
+                eff.append((iv["lo"] <= t <= iv["hi"], iv["hi"] - iv["lo"]))
+                lo, hi = x["with_bias"].get(name, (iv["lo"], iv["hi"]))
+                wb.append((lo <= t <= hi, hi - lo))
+                c = (x["coastdown"].get("intervals") or {}).get(name)
+                if c is not None:
+                    cdv.append(c["lo"] <= t <= c["hi"])
+                is_flagged = name in x["flags"]
+                flagged += is_flagged
+                split += name in x["bias_flags"]
+                miss += (not lo <= t <= hi) and not is_flagged
+        n = len(eff)
+        cov = lambda z: f"{np.mean([a for a, _ in z]):.0%}, {np.mean([b for _, b in z]):.4g}"  # noqa: E731
+        lines.append(f"| {key} [{unit}] | {n} | {cov(eff)} | {cov(wb)} | {len(cdv)}, "
+                     f"{f'{np.mean(cdv):.0%}' if cdv else '-'} | {flagged} | {split} | {miss} |")
     return "\n".join(lines)
 
 
@@ -187,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.json, "w", encoding="utf-8") as fh:
                 fh.write("\n".join(json.dumps(r) for r in rows) + "\n")
     print(tables(rows))
+    print()
+    print(honesty_table(rows))
     return 0
 
 

@@ -156,6 +156,7 @@ class InertiaSpec:
 class RoadSpec:
     enabled: bool = True
     terms: tuple[str, ...] = ("c0", "c2")
+    drive_losses: bool = True  # stage 1 also reports the coast-down-equivalent road load (training/coastdown.py)
 
 
 @dataclass(frozen=True)

@@ -127,7 +127,8 @@ def uncertainty_block(result: FitResult, confound: str | None) -> dict[str, Any]
     return {"method": u.method, "intervals": {k: iv.to_dict() for k, iv in u.intervals.items()},
             "not_identified": flags, "width_fraction": WIDTH_FRACTION, "excitation": u.excitation,
             "stage2_residual": u.method["stage2_residual"],
-            "between_trips": {k: iv.to_dict() for k, iv in u.between_trips.items()}}
+            "between_trips": {k: iv.to_dict() for k, iv in u.between_trips.items()},
+            "coastdown": u.coastdown, "model_bias": u.model_bias}
 
 
 def fit_into_run(drive: Any, spec: Any, spec_path: Path, cfg: TrainConfig, out: Path, *, force: bool = False,

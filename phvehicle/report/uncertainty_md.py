@@ -42,12 +42,47 @@ def uncertainty_section(m: Mapping[str, Any]) -> list[str]:
         ok = "**no**" if key in flags else ("not flagged" if key.startswith("b_star") else "yes")
         lines.append(f"| {_name(key)} | {iv['value']:.4g} | {iv['se']:.2g} | {iv['lo']:.4g} to {iv['hi']:.4g} | "
                      f"{iv['unit']} | {ok} |")
+    lines += road_load_lines(u)
     lines += between_trips_lines(u)
     lines += ["", f"Not identified: a 95 % interval wider than {u['width_fraction']:.0%} of the value, or reaching "
               "the parameter's bound, or (A and c0) movable by an offset of the command (docs/uncertainty.md in the phvehicle sources)."]
     reasons = list(dict.fromkeys(flags.values()))  # A and c0 share the command-offset sentence: listed once
     lines += [""] + ([f"- {r}" for r in reasons] if reasons else ["- every parameter above is identified"])
     lines += excitation_lines(u.get("excitation") or {})
+    return lines
+
+
+def road_load_lines(u: Mapping[str, Any]) -> list[str]:
+    """The road load twice: effective in gear (for prediction, with its model-bias interval) and coast-down
+    equivalent (for a comparison with a test), or why the second is not computed."""
+    cd, mb, iv = u.get("coastdown") or {}, u.get("model_bias") or {}, u.get("intervals") or {}
+    if not cd and not mb:
+        return []
+    flags = u.get("not_identified") or {}
+    lines = ["", "**Road load: effective in gear and coast-down equivalent** (docs/uncertainty.md, "
+             "\"Coast-down-equivalent road load\")", "",
+             "| quantity | effective in gear (prediction) | with model bias | coast-down equivalent | identified as coast-down |",
+             "|---|---|---|---|---|"]
+    cdi = cd.get("intervals") or {}
+    for key in ("road_load_A_N", "road_load_C_N_per_mps2"):
+        if key not in iv:
+            continue
+        e, wb, c = iv[key], (mb.get("with_bias") or {}).get(key), cdi.get(key)
+        bias = f"{wb[0]:.4g} to {wb[1]:.4g}" if wb else ""
+        coast = f"{c['value']:.4g} ({c['lo']:.4g} to {c['hi']:.4g})" if c else "not computed"
+        ok = "**no**" if f"coastdown_{key}" in (cd.get("flags") or {}) or not c else "yes"
+        lines.append(f"| {_name(key)} | {e['value']:.4g} ({e['lo']:.4g} to {e['hi']:.4g}) | {bias} | {coast} | "
+                     f"{ok if key not in flags or ok == '**no**' else '**no**'} |")
+    if cd.get("computed"):
+        losses = cd.get("drive_side_losses") or {}
+        text = ", ".join(f"{k.removesuffix('_W').removesuffix('_N').replace('_', ' ')} {x['value']:.4g} {x['unit']}"
+                         for k, x in losses.items() if x)
+        lines += ["", f"Drive-side losses in gear: {text}. Open-driveline windows: {cd['open_driveline_windows']}."]
+    elif cd.get("reason"):
+        lines += ["", f"Coast-down equivalent not computed: {cd['reason']}."]
+    if mb:
+        lines += ["", f"Model bias: stage 1 below and above {mb['split_mps']:.1f} m/s; the interval with model bias widens "
+                  "the bootstrap's by half their difference."]
     return lines
 
 

@@ -211,6 +211,15 @@ def full_theta(pieces: Pieces, lam: float) -> np.ndarray:
                         pieces.rhs.sum(axis=0) / n, pieces.lo, pieces.hi)
 
 
+def weighted_solution(regressors: Callable[[np.ndarray], Regression], ends: np.ndarray, target: np.ndarray,
+                      infos: dict[str, ParamInfo], lam: float, weights: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Eq. (41)-(42) on the windows `ends` with per-window weights (one cell): a robust stage's final solve, or a
+    subset's (weights 0 outside it), as parameter name -> values."""
+    pieces = cell_pieces(regressors, ends, target, np.zeros(len(ends), dtype=np.int64), 1, infos, weights)
+    theta = full_theta(pieces, lam)
+    return {name: theta[sl] for name, sl in pieces.blocks.items()}
+
+
 def bias_replicates(a: np.ndarray, v: np.ndarray, dt: float, b_star: float, cells: Cells, draws: np.ndarray,
                     trip: int, keep: np.ndarray, segment: np.ndarray | None = None) -> np.ndarray:
     """b* of eq. (35) of trip `trip` on each replicate's cells of that trip.

@@ -27,7 +27,7 @@ from phvehicle.models.resolve import (bound_candidates, bound_spec, complete_dri
                                       resolve_spec)
 from phvehicle.models.spec import ModelSpec, check_drive
 from phvehicle.models.vehicle import VehicleModel, build_vehicle
-from phvehicle.training import checks, identifiability, robust, stage1, stage2, unlogged
+from phvehicle.training import checks, coastdown, identifiability, modelbias, robust, stage1, stage2, unlogged
 from phvehicle.training.baselines import BlackboxResult, blackbox_job, run_blackbox
 from phvehicle.training.config import ADAM_DEFAULT_LR, TrainConfig
 from phvehicle.training.nnfit import History, Progress, load_runs
@@ -161,6 +161,12 @@ def _uncertainty(spec: ModelSpec, prep: Prepared, ends: np.ndarray, cfg: TrainCo
                            cfg.bootstrap_replicates, cfg.bootstrap_block_m, cfg.seed, s1.weights)
     u.excitation = identifiability.excitation(prep, ends, spec.drive.gears)
     u.flags = identifiability.flags(u.intervals, u.excitation)
+    regs = lambda e: backbone_regressors(spec, prep.scales, series, e)  # noqa: E731
+    reps = (cfg.bootstrap_replicates, cfg.bootstrap_block_m, cfg.seed)
+    u.coastdown = coastdown.coastdown(spec, prep, ends, infos, cfg.lambda_fir, regs, s1.weights, *reps)
+    u.model_bias = modelbias.speed_halves(spec, prep, ends, infos, cfg.lambda_fir, regs, s1.weights, u.intervals, *reps)
+    u.flags.update({k: why for k, why in u.model_bias.get("flags", {}).items() if k not in u.flags})
+    u.flags.update({k: why for k, why in coastdown.effective_flags(u.coastdown).items() if k not in u.flags})
     return u
 
 

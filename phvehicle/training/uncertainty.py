@@ -103,6 +103,10 @@ class Stage1Uncertainty:
     flags: dict[str, str] = field(default_factory=dict)  # name -> why it is not identified
     # whole trips resampled: how much the estimate moves from trip to trip (empty below MIN_TRIPS trips)
     between_trips: dict[str, Interval] = field(default_factory=dict)
+    # the coast-down-equivalent road load and the drive-side losses (training/coastdown.py; empty: not asked)
+    coastdown: dict[str, Any] = field(default_factory=dict)
+    # slow against fast windows: the model-bias component and the widened intervals (training/modelbias.py)
+    model_bias: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
