@@ -19,6 +19,15 @@ the residual's autocorrelation over road distance, and the wall time of stage 1 
     PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/uncertainty_coverage.py \\
         --seeds 1-20 --routes 5 --blocks 250,500,1000,2000,4000
 
+The last table (issue 28) is the honesty check per scenario: how often the effective interval, the interval
+with model bias (training/modelbias.py) and the coast-down-equivalent interval (training/coastdown.py) cover
+the truth, how wide they are, how many cases are flagged "not identified", and how many intervals miss the
+truth without a flag (the count that must be 0). Each case is `phvehicle fit --bootstrap`'s stage 1 and
+intervals, called directly (stage 2 does not change A or C), so a case costs seconds:
+
+    PHVEHICLE_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/uncertainty_coverage.py \\
+        --seeds 1-6 --routes 2 --scenario ev
+
 Prints markdown tables; --json FILE writes one JSON object per seed.
 """
 

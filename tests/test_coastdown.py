@@ -90,3 +90,14 @@ def test_without_open_driveline_windows_the_road_load_and_losses_trade_exactly()
     np.testing.assert_allclose(reg.phi @ theta, y, atol=1e-12)
     np.testing.assert_allclose(reg.phi @ shifted, y, atol=1e-12)
     assert not cd.open_driveline(s, ends, 25).any()
+
+
+def test_effective_road_load_is_flagged_exactly_when_no_coast_down_one_is_identified():
+    off = {"computed": False, "reason": "[road] drive_losses = false"}
+    no_gear = {"computed": False, "reason": "no gear column"}
+    few = {"computed": True, "flags": {"coastdown_road_load_A_N": "coast-down A not identified: 0 open-driveline windows"}}
+    wide = {"computed": True, "flags": {"coastdown_road_load_C_N_per_mps2": "coast-down C not identified: its interval is wide"}}
+    assert cd.effective_flags(off) == {} and cd.effective_flags(wide) == {}
+    for case, why in ((no_gear, "no gear column"), (few, "0 open-driveline windows")):
+        flags = cd.effective_flags(case)
+        assert set(flags) == set(cd.ROAD_KEYS) and all(f.endswith(why) for f in flags.values())

@@ -13,7 +13,7 @@ from phvehicle.datasets.embedded import default_drive
 from phvehicle.datasets.schema import Drive
 from phvehicle.models.spec import load_spec
 from phvehicle.training import bootstrap as bs
-from phvehicle.training import identifiability, pipeline, stage1
+from phvehicle.training import identifiability, modelbias, pipeline, stage1
 from phvehicle.training.config import TrainConfig
 from phvehicle.training.regressors import backbone_regressors
 from phvehicle.training.uncertainty import interval, payload_samples, slope_replicates, stage1_uncertainty
@@ -309,3 +309,23 @@ def test_a_reason_shared_by_two_flags_is_listed_once():
     assert rows["| road load A = M c0"].endswith("| **no** |") and rows["| c0"].endswith("| **no** |")
     assert rows["| road load C = M c2 / v_scale^2"].endswith("| yes |")
     assert lines.count(f"- {why}") == 1
+
+
+def test_speed_halves_widen_by_half_their_difference_and_flag_only_beyond_their_intervals(default_fit):
+    """The model-bias component (training/modelbias.py): each half is stage 1 on its own windows, the interval
+    with model bias is the whole fit's widened by delta = |slow - fast| / 2, and a flag appears exactly when the
+    paired difference's interval excludes 0."""
+    f = default_fit
+    mb = modelbias.speed_halves(f.spec, f.prep, f.ends, f.infos, 3e-5, f.regf, None, f.u.intervals, 100, 1000.0, 7)
+    v = f.prep.series()["vel"][f.ends]
+    slow = bs.weighted_solution(f.regf, f.ends, f.prep.acc_bar[f.ends], f.infos, 3e-5, (v < mb["split_mps"]).astype(float))
+    assert mb["subsets"]["slow"]["road_load_A_N"]["value"] == pytest.approx(f.spec.mass * slow["c0"][0], rel=1e-9)
+    assert mb["split_mps"] == pytest.approx(float(np.median(v)))
+    for key in modelbias.KEYS:
+        a, b = mb["subsets"]["slow"][key]["value"], mb["subsets"]["fast"][key]["value"]
+        delta, iv = abs(a - b) / 2, f.u.intervals[key]
+        assert mb["bias"][key] == pytest.approx(delta)
+        assert mb["with_bias"][key] == pytest.approx([max(iv.lo - delta, 0.0), iv.hi + delta])
+        d = mb["difference"][key]
+        assert d["value"] == pytest.approx(a - b)
+        assert (key in mb["flags"]) == (not d["lo"] <= 0.0 <= d["hi"])
