@@ -33,9 +33,14 @@ def _on_signal(signum: int, frame: Any) -> None:
 
 def _load(args: argparse.Namespace, path: Path | None = None) -> Any:
     from phvehicle.datasets.io import load_drive, parse_column_map
+    from phvehicle.fleet.manifest_data import is_manifest, load_manifest_drive
 
     cmap = parse_column_map(args.columns)
-    drive = load_drive(path or args.data, cmap, drop_invalid=args.drop_invalid, resample=args.resample)
+    source = path or args.data
+    if is_manifest(source):  # one vehicle's trips, with their trip_mass_kg
+        drive = load_manifest_drive(source, args.columns, drop_invalid=args.drop_invalid, resample=args.resample)
+    else:
+        drive = load_drive(source, cmap, drop_invalid=args.drop_invalid, resample=args.resample)
     for name, column in (cmap or {}).items():  # the protocol never reads truth: say so when a user maps it in
         if isinstance(column, str) and column.startswith("true_"):
             drive.notes.append(f"--columns {name}={column}: '{column}' is the simulator's ground truth, not a "

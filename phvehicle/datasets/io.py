@@ -22,6 +22,7 @@ from .columns import NONE, check_column_map, parse_column_map, select_columns
 from .compressed import DECOMPRESSION_ERRORS, compression, log_files
 from .csvfile import ENCODINGS, apply_units_row, read_table, sniff, stamp_conversions, strip_trailing_blank, to_numeric
 from .fills import drop_fills
+from .tripmass import MASS, check_declared_everywhere, check_mass_column
 from .multirate import fill_multirate
 from .schema import ABSENT_MEANING, ALT_WINDOW_COLUMNS, DT, GENERIC_COLUMNS, TRUTH_PREFIX, DataError, Drive, Trip
 
@@ -57,11 +58,12 @@ def load_drive(
     files, official = _source_files(root)
     opts = _Options(colmap, drop_invalid, min_samples)
     pieces = [_load_file(f, opts) for f in files]
+    check_declared_everywhere([p.source for p in pieces], [MASS in p.frame.columns for p in pieces])
     _check_same_layout(pieces)
     frame, trips = _concat(pieces)
     declared = {k for k, v in colmap.items() if v == NONE and k != "time"}
     missing = {c for c, (_, required, _) in GENERIC_COLUMNS.items()
-               if c not in ("time", "rpm") and not required and c not in frame.columns}
+               if c not in ("time", "rpm", MASS) and not required and c not in frame.columns}
     acc_source = "speed" if "acc" in missing else "logged"
     if acc_source == "speed":  # the target of eq. (28) from the speed; before the gears, which read it
         at = 1 + max(frame.columns.get_loc(c) for c in ("vel", "trq", "brk", "gear") if c in frame.columns)
@@ -221,11 +223,14 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
     values = spread_coarse_stamps(values, rows, notes)  # before drop_repeated: equal stamps are not repeats here
     values, segment = drop_repeated(values, segment, rows, notes)
     check_values(values, rows, notes)
+    trip_mass = check_mass_column(values, rows)
     segment, needs_regrid = check_time(values, segment, rows, notes)
     values, segment = drop_fills(values, segment, rows, notes)
     check_units(values, segment, rows)
     if needs_regrid:
         values, segment = regrid(values, segment, rows, notes)
+    if trip_mass is not None:  # the declared constant exactly, whatever the resampler's filter rounded
+        values[MASS] = np.full(len(values["vel"]), trip_mass)
     if fmt == "generic" and "time" not in values:
         notes.append(f"{src}: no time column, 20 Hz assumed")
     frame = _build_frame(values, segment)
@@ -239,7 +244,7 @@ def _load_encoded(path: Path, encoding: str, opts: _Options) -> _Piece:
 
 def _build_frame(values: dict[str, np.ndarray], segment: np.ndarray) -> pd.DataFrame:
     """The output columns in contract order; time is added by `_concat`."""
-    order = [c for c in ("vel", "trq", "brk", "gear", "acc", "alt", "rpm", *ALT_WINDOW_COLUMNS) if c in values]
+    order = [c for c in ("vel", "trq", "brk", "gear", "acc", "alt", "rpm", MASS, *ALT_WINDOW_COLUMNS) if c in values]
     order += [c for c in values if c.startswith(TRUTH_PREFIX)]
     data: dict[str, np.ndarray] = {c: values[c].astype(np.float64) for c in order}
     if "gear" in data:

@@ -95,6 +95,8 @@ class Prepared:
             out["grade"] = self.grade
         if d.has_alt_window:
             out["alt"] = d.alt_window()
+        if d.has("mass"):  # a declared trip mass [kg] (tripmass.py), constant within each trip
+            out["mass"] = d.column("mass")
         return out
 
 

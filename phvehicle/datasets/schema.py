@@ -34,6 +34,7 @@ GENERIC_COLUMNS: dict[str, tuple[str, bool, bool]] = {
     "alt": ("m", False, True),
     "acc": ("m/s^2", False, True),  # without it the target is dv/dt of the speed (derived_acc.py)
     "rpm": ("engine speed, any unit", False, True),
+    "mass": ("kg, the trip's total mass, constant within a trip", False, True),  # tripmass.py
 }
 # What an absent optional column means for the model (the note the loader adds).
 ABSENT_MEANING = {

@@ -11,7 +11,7 @@ from phvehicle.datasets.compressed import log_files
 from phvehicle.datasets.schema import DataError
 
 REQUIRED = ("vehicle", "path")
-OPTIONAL = ("mass_kg", "columns", "model", "notes", "reference")
+OPTIONAL = ("mass_kg", "columns", "model", "notes", "reference", "trip_mass_kg")
 VEHICLE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 TRUE_WORDS, FALSE_WORDS = {"1", "true", "yes", "y"}, {"", "0", "false", "no", "n"}
 
@@ -21,6 +21,8 @@ class Trip:
     path: Path
     reference: bool = False  # driven at the nominal mass: the payload reference (docs/fleet.md)
     notes: str = ""
+    mass_kg: float | None = None  # the trip's declared total mass (`trip_mass_kg`, datasets/tripmass.py)
+    line: int = 0  # its manifest line
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,7 @@ def _from_manifest(path: Path) -> list[Vehicle]:
         v = per.setdefault(name, {"trips": [], "line": line})
         if name not in order:
             order.append(name)
-        v["trips"].append(Trip(trip_path, ref in TRUE_WORDS, rec.get("notes", "")))
+        v["trips"].append(Trip(trip_path, ref in TRUE_WORDS, rec.get("notes", ""), _trip_mass(path, line, rec), line))
         for key in ("mass_kg", "columns", "model"):
             value = rec.get(key, "")
             if not value:
@@ -116,15 +118,7 @@ def _from_manifest(path: Path) -> list[Vehicle]:
     out = []
     for name in order:
         v = per[name]
-        mass = None
-        if "mass_kg" in v:
-            value, line = v["mass_kg"]
-            try:
-                mass = float(value)
-            except ValueError:
-                mass = float("nan")
-            if not 0 < mass <= 1e6:
-                raise DataError(f"{path}: manifest line {line}, column 'mass_kg': {value!r} is not a mass in (0, 1e6] kg")
+        mass = _mass(path, v["mass_kg"][1], "mass_kg", v["mass_kg"][0]) if "mass_kg" in v else None
         model = None
         if "model" in v:
             model = Path(v["model"][0]).expanduser()
@@ -133,6 +127,23 @@ def _from_manifest(path: Path) -> list[Vehicle]:
         out.append(Vehicle(name, tuple(v["trips"]), mass, v["columns"][0] if "columns" in v else None, model,
                            notes=notes))
     return out
+
+
+def _trip_mass(path: Path, line: int, rec: dict[str, str]) -> float | None:
+    """The row's `trip_mass_kg`: a mass in (0, 1e6] kg, or None when empty."""
+    value = rec.get("trip_mass_kg", "")
+    return _mass(path, line, "trip_mass_kg", value) if value else None
+
+
+def _mass(path: Path, line: int, column: str, value: str) -> float:
+    """A manifest mass in (0, 1e6] kg, else DataError naming the line and column."""
+    try:
+        mass = float(value)
+    except ValueError:
+        mass = float("nan")
+    if not 0 < mass <= 1e6:
+        raise DataError(f"{path}: manifest line {line}, column '{column}': {value!r} is not a mass in (0, 1e6] kg")
+    return mass
 
 
 def _numbered(text: str, rows: list[list[str]]) -> list[tuple[int, list[str]]]:

@@ -28,6 +28,7 @@ def load_vehicle(vehicle: Vehicle, columns: str | None, *, drop_invalid: bool = 
     regenerated as k dt (the loader's folder rule), so a FOLDER vehicle reads exactly as `fit` reads it."""
     colmap = parse_column_map(vehicle.columns or columns)
     drives = [load_drive(t.path, colmap, drop_invalid=drop_invalid, resample=resample) for t in vehicle.trips]
+    drives = declare_trip_masses(vehicle, drives)
     first = drives[0]
     for t, d in zip(vehicle.trips[1:], drives[1:]):
         if d.acc_source != first.acc_source:  # a derived acc column would pass the layout check below
@@ -54,6 +55,32 @@ def load_vehicle(vehicle: Vehicle, columns: str | None, *, drop_invalid: bool = 
                   acc_source=first.acc_source,
                   trips=[Trip(r.file, r.start, r.stop) for r in ranges])  # per-trip b*, as `fit FOLDER`
     return drive, ranges
+
+
+def declare_trip_masses(vehicle: Vehicle, drives: list[Drive]) -> list[Drive]:
+    """The manifest's `trip_mass_kg` as each trip's constant `mass` column (datasets/tripmass.py); refused when
+    it is given for some trips and not others, or beside a `mass` column of the log."""
+    from phvehicle.datasets.tripmass import MASS, check_declared_everywhere
+
+    given = [t.mass_kg is not None for t in vehicle.trips]
+    if not any(given):
+        check_declared_everywhere([str(t.path) for t in vehicle.trips], [d.has(MASS) for d in drives])
+        return drives
+    if not all(given):
+        missing = [t for t in vehicle.trips if t.mass_kg is None]
+        raise DataError(f"manifest line {missing[0].line}, column 'trip_mass_kg': empty for {missing[0].path}, but "
+                        f"line {next(t.line for t in vehicle.trips if t.mass_kg is not None)} declares one; declare the mass "
+                        "of every trip or of none")
+    out = []
+    for t, d in zip(vehicle.trips, drives):
+        if d.has(MASS):
+            raise DataError(f"{t.path}: column '{MASS}': the log declares a trip mass and manifest line {t.line} gives "
+                            "trip_mass_kg; declare it once")
+        frame = d.frame.copy()
+        frame.insert(list(frame.columns).index("segment"), MASS, float(t.mass_kg))
+        d.frame = frame
+        out.append(d)
+    return out
 
 
 def _acc_label(drive: Drive) -> str:

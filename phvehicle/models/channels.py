@@ -45,6 +45,9 @@ class Channel:
     params: dict[str, ParamInfo] = field(default_factory=dict)
     inputs: tuple[str, ...] = ()
     description: str = ""
+    # with a declared trip mass, a channel whose parts scale differently: (the part per unit mass, the
+    # mass-independent force part), either None when empty; `stream` is their sum (vehicle.at_trip_mass)
+    split: tuple[Any, Any] | None = None
 
 
 @dataclass
@@ -63,6 +66,7 @@ class GraphInputs:
     memo: dict[str, Any] = field(default_factory=dict)  # streams shared by several builders (declared once)
     seed: int = 7  # the residual's initial draw
     others: dict[str, Any] = field(default_factory=dict)  # further inputs, declared on first use
+    mass: Any | None = None  # the declared trip mass m [kg] ([vehicle] trip_mass)
 
     def input(self, name: str, dimensions: int = 1) -> Any:
         """An nnodely Input a channel kind beyond the built-in ones reads (declared once per graph)."""
@@ -104,6 +108,34 @@ def inverse_mass_factor(ctx: GraphInputs) -> Any | None:
     return out
 
 
+def mass_ratio(ctx: GraphInputs) -> Any | None:
+    """r = M / m, the nominal over the declared trip mass (docs/equations.md, "A declared trip mass"); None
+    without a declared mass."""
+    if ctx.mass is None:
+        return None
+    if "mass_ratio" not in ctx.memo:
+        ctx.memo["mass_ratio"] = nn.Constant("nominal_mass", values=[float(ctx.spec.mass)]) / ctx.mass.last()
+    return ctx.memo["mass_ratio"]
+
+
+def inverse_mass_factor_at_trip_mass(ctx: GraphInputs, r: Any) -> Any | None:
+    """M / M_eff(m) = 1 / (1 + (gamma_m(G_k) - 1) r) at the trip mass m = M / r: the rotating parts keep their
+    equivalent mass (gamma_m - 1) M whatever the payload; None for the paper's static mass."""
+    inv = inverse_mass_factors(ctx.spec)
+    if inv is None:
+        return None
+    excess = 1.0 / inv - 1.0  # gamma_m - 1 per gear center
+    if np.all(excess == excess[0]):
+        gm1 = nn.Constant("mass_factor_excess", values=[float(excess[0])])
+    else:
+        onehot = gear_onehot(ctx)
+        gm1 = None
+        for i, x in enumerate(excess):
+            term = nn.Select(onehot, i) * nn.Constant(f"mass_factor_excess_{i}", values=[float(x)])
+            gm1 = term if gm1 is None else gm1 + term
+    return nn.Constant("one_inv_mass", values=[1.0]) / (nn.Constant("one_mass", values=[1.0]) + gm1 * r)
+
+
 def inverse_mass_factors(spec: ModelSpec) -> np.ndarray | None:
     """1 / gamma_m per gear center [neutral, *gears]; None when every factor is 1 (the paper's eq. 18)."""
     f = np.asarray(mass_factors(spec), dtype=np.float64)
@@ -123,6 +155,26 @@ def inverse_mass_factor_at(spec: ModelSpec, series: Mapping[str, np.ndarray], en
     c = np.asarray(gear_centers(spec), dtype=np.float64)
     mids = c[:-1] + np.abs(np.diff(c)) / 2
     return inv[np.searchsorted(mids, np.asarray(gear, dtype=np.float64)[ends], side="right")]
+
+
+def trip_mass_ratio_at(spec: ModelSpec, series: Mapping[str, np.ndarray], ends: np.ndarray) -> np.ndarray | None:
+    """r = M / m at the window ends (None unless [vehicle] trip_mass); a series without a declared mass is
+    at the nominal mass, r = 1."""
+    if not spec.vehicle.trip_mass:
+        return None
+    if "mass" not in series:
+        return np.ones(len(ends))
+    return float(spec.mass) / np.asarray(series["mass"], dtype=np.float64)[np.asarray(ends)]
+
+
+def balance_factors_at(spec: ModelSpec, series: Mapping[str, np.ndarray], ends: np.ndarray
+                       ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(r, M / M_eff) at the window ends, as the graph computes them (`mass_ratio`,
+    `inverse_mass_factor_at_trip_mass`); None where the balance has no such factor."""
+    r, inv = trip_mass_ratio_at(spec, series, ends), inverse_mass_factor_at(spec, series, ends)
+    if r is not None and inv is not None:
+        inv = 1.0 / (1.0 + (1.0 / inv - 1.0) * r)
+    return r, inv
 
 
 def drive_channel(ctx: GraphInputs) -> Channel:
@@ -190,19 +242,30 @@ def inertia_channel(ctx: GraphInputs) -> Channel:
 
 
 def road_channel(ctx: GraphInputs) -> Channel:
-    """a_road = c0 + c1 v~ + c2 v~^2 >= 0, eq. (30) divided by M."""
+    """a_road = c0 + c1 v~ + c2 v~^2 >= 0, eq. (30) divided by M.
+
+    At a declared trip mass the rolling resistance (c0, and its speed dependence c1) is per unit mass and
+    the aerodynamic drag (c2) a force: `split` holds the two (docs/equations.md, "A declared trip mass")."""
     v = ctx.vel.last() / ctx.scale["v_scale"]
     power = {"c0": 0, "c1": 1, "c2": 2}
     stream = None
     params: dict[str, ParamInfo] = {}
+    parts: dict[bool, Any] = {}  # aerodynamic? -> the sum of its pieces
     for term in ctx.spec.road.terms:
         c = nn.Parameter(term, values=_init(ctx.init, term, np.array([0.0])))
         piece = c if power[term] == 0 else c * (v if power[term] == 1 else v * v)
         stream = piece if stream is None else stream + piece
         params[term] = ParamInfo((1,), NONNEG, "road")
+        if ctx.mass is not None:
+            aero = power[term] == 2
+            parts[aero] = piece if aero not in parts else parts[aero] + piece
     if "c0" in ctx.spec.road.terms and len(ctx.spec.road.terms) == 1:
         stream = stream + 0.0 * v  # broadcast the constant over the batch
-    return Channel("road", stream, params, ("vel",), "aggregate road load")
+    split = None
+    if ctx.mass is not None:
+        weight = parts.get(False)
+        split = (None if weight is None else weight + 0.0 * v, parts.get(True))
+    return Channel("road", stream, params, ("vel",), "aggregate road load", split=split)
 
 
 def brake_input(ctx: GraphInputs) -> Any:

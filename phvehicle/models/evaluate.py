@@ -22,8 +22,11 @@ BATCH = 16384
 def graph_windows(vm: VehicleModel, series: Mapping[str, np.ndarray], ends: np.ndarray) -> dict[str, np.ndarray]:
     """Windows of every graph input ending at `ends`, sized as nnodely resolved them."""
     sizes = dict(vm.windows)
+    n = len(next(iter(series.values())))
     if TARGET in sizes and TARGET not in series:
-        series = {**series, TARGET: np.zeros(len(next(iter(series.values()))))}
+        series = {**series, TARGET: np.zeros(n)}
+    if "mass" in sizes and "mass" not in series:  # no declared trip mass: the nominal one (r = 1)
+        series = {**series, "mass": np.full(n, float(vm.spec.mass))}
     return make_windows(series, sizes, ends)
 
 

@@ -25,7 +25,9 @@ from phvehicle.models.spec import ModelSpec
 from phvehicle.models.vehicle import TARGET, VehicleModel, add_residual_losses, momentum_balance
 
 BACKBONE_INPUT = "a_fir_in"  # the frozen backbone's a_FIR per window
-INVERSE_MASS_INPUT = "inv_mass_factor_in"  # 1 / gamma_m(G_k) per window, with a mass factor (eq. 18)
+# the residual's factor per window: 1 / gamma_m(G_k) with a mass factor (eq. 18), r / (1 + (gamma_m - 1) r)
+# at a declared trip mass m = M / r (docs/equations.md)
+INVERSE_MASS_INPUT = "inv_mass_factor_in"
 
 
 @nnadapter.quietly
@@ -37,7 +39,8 @@ def build_frozen(spec: ModelSpec, scales: Mapping[str, float], residual_values: 
     f, params = ch.mlp(feature_input(dim), spec.residual.hidden, "res", np.random.default_rng(seed),
                        zero_last=True, owner="residual", init=init)
     residual = ch.bounded(spec, f)
-    inv_m = nn.Input(INVERSE_MASS_INPUT).last() if ch.inverse_mass_factors(spec) is not None else None
+    scaled = ch.inverse_mass_factors(spec) is not None or spec.vehicle.trip_mass
+    inv_m = nn.Input(INVERSE_MASS_INPUT).last() if scaled else None
     a_hat = momentum_balance({"residual": residual}, backbone=nn.Input(BACKBONE_INPUT).last(), inverse_mass_factor=inv_m)
     m = nn.Modely(visualizer=None, seed=seed)
     m.addModel("residual", [nn.Output("a_res", residual)])

@@ -87,6 +87,9 @@ def fused_plan(vm: VehicleModel) -> FusedPlan:
     from phvehicle.models.vehicle import TARGET
 
     spec, scales = vm.spec, vm.scales
+    if spec.vehicle.trip_mass:
+        raise ExportError("fused evaluator: a declared trip mass ([vehicle] trip_mass) is not folded; "
+                          "use the torch or ONNX export, which take the input 'mass'")
     P = nnadapter.live_parameters(vm.modely)
     dims_all = nnadapter.input_dims(vm.modely)
     sizes = {n: k for n, k in nnadapter.input_windows(vm.modely).items() if n != TARGET}

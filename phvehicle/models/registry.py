@@ -74,6 +74,10 @@ class ChannelKind:
     backbone: bool = True  # part of a_FIR (eq. 21/38) and of stage 1; False: the residual
     port: bool = True  # part of the port input u_theta (eq. 15); False: the storage (grade) channel
     dissipative: bool = False  # v F_c >= 0 is certified (eq. 26): counted in the violations
+    # at a declared trip mass m (docs/equations.md): a channel is a force (F_c / m = (M / m) F_c / M) unless it
+    # is per unit mass (`weight`: the whole channel, its fixed term included) or some of its parameters are
+    weight: bool = False
+    weight_params: tuple[str, ...] = ()
     regressor_windows: Callable[[ModelSpec], dict[str, int]] | None = None  # input -> samples for Phi_c (exactly these reach `regressors`)
     regressors: Callable[[ModelSpec, Mapping[str, np.ndarray], Mapping[str, float]],
                          tuple[list[tuple[str, np.ndarray]], np.ndarray | None]] | None = None
@@ -338,7 +342,7 @@ def _residual_columns(spec: ModelSpec) -> dict[str, str]:
 for _k in (
     ChannelKind("grade", +1, "a_grade",
                 lambda s: "-M g h'(s)" if s.grade.mode == "profile" else "M a_geom(alt1..alt21)",
-                GradeSpec, ch.grade_channel, _grade_columns, port=False,
+                GradeSpec, ch.grade_channel, _grade_columns, port=False, weight=True,
                 regressor_windows=_grade_windows, regressors=_grade_regressors, fold=_grade_fold,
                 truth="true_F_grade", tex=r"F_\mathrm{grade}", color="tab:olive"),
     ChannelKind("drive", +1, "a_drive", lambda s: "F_drive", DriveSpec, ch.drive_channel, _drive_columns,
@@ -349,7 +353,8 @@ for _k in (
                 regressor_windows=_inertia_windows, regressors=_inertia_regressors, fold=_inertia_fold,
                 quantities=_inertia_quantities, energy="inertia_exchanged", tex=r"F_\mathrm{inertia}", color="tab:gray"),
     ChannelKind("road", -1, "a_road", lambda s: "F_road", RoadSpec, ch.road_channel, lambda s: {},
-                dissipative=True, regressor_windows=_road_windows, regressors=_road_regressors, fold=_road_fold,
+                dissipative=True, weight_params=("c0", "c1"),
+                regressor_windows=_road_windows, regressors=_road_regressors, fold=_road_fold,
                 quantities=_road_quantities, energy="road_dissipated", truth="true_F_road", tex=r"F_\mathrm{road}", color="tab:brown"),
     ChannelKind("brake", -1, "a_brake", lambda s: "F_brake", BrakeSpec, ch.brake_channel,
                 lambda s: {s.brake.input: "brake"}, dissipative=True,

@@ -120,6 +120,9 @@ class VehicleSpec:
     # gamma_m of eq. (18) with rotating inertia: M_eff(G) = gamma_m(G) M. One value for every gear, or one per
     # gear number from neutral up, [gamma_0, gamma_1, ...]; 1.0 is the paper's static mass (docs/equations.md)
     mass_factor: tuple[float, ...] = (1.0,)
+    # eq. (18) at a declared trip mass m: the graph reads the input `mass` [kg] (docs/equations.md, "A declared
+    # trip mass"); `fit` turns it on when the data declares one (datasets/tripmass.py)
+    trip_mass: bool = False
 
 
 @dataclass(frozen=True)
@@ -226,6 +229,10 @@ class ModelSpec:
         if not (math.isfinite(mass_kg) and 0 < mass_kg <= MAX_MASS_KG):
             raise SpecError(f"--mass must be in (0, {MAX_MASS_KG:g}] kg, got {mass_kg}")
         return _replace(self, vehicle=dataclasses.replace(self.vehicle, mass_kg=float(mass_kg)))
+
+    def with_trip_mass(self, on: bool = True) -> "ModelSpec":
+        """A copy whose balance reads (or ignores) a declared trip mass (`[vehicle] trip_mass`)."""
+        return _replace(self, vehicle=dataclasses.replace(self.vehicle, trip_mass=bool(on)))
 
     def with_mass_factor(self, factor: str | float) -> "ModelSpec":
         """A copy with another mass factor gamma_m (`--mass-factor`)."""

@@ -25,6 +25,9 @@ SCALE_NAMES = ("v_scale", "trq_scale", "brk_scale", "grade_scale", "alt_scale", 
 def momentum_balance(streams: Mapping[str, Any], backbone: Any = None, inverse_mass_factor: Any = None) -> Any:
     """Eq. (18): a_hat = (-M g h'(s) + F_drive - F_road - F_brake + F_res) / (gamma_m M).
 
+    At a declared trip mass the streams are those of `at_trip_mass` and the divisor is the trip's
+    effective mass m + (gamma_m - 1) M (`channels.inverse_mass_factor_at_trip_mass`).
+
     a_hat = sum over the registered channel kinds c of sign_c * streams[c], in the order of eq. (18);
     every stream is already a force divided by M (see `channels`), and a channel that is missing
     or None is left out. The sum is divided by the mass factor gamma_m(G_k) (`inverse_mass_factor` =
@@ -52,6 +55,23 @@ def momentum_balance(streams: Mapping[str, Any], backbone: Any = None, inverse_m
     if backbone is None:
         return total
     return backbone if total is None else backbone + total
+
+
+def at_trip_mass(kind: Any, channel: ch.Channel, r: Any) -> Any:
+    """A channel's stream at the declared trip mass m = M / r (docs/equations.md, "A declared trip mass"):
+
+        F_c / m = w_c + r f_c,
+
+    with w_c its part per unit mass (grade, rolling resistance: unchanged) and f_c = F_c / M its
+    mass-independent force part (drive, inertia, aerodynamic drag, brake, residual: times M / m)."""
+    if kind.weight:
+        return channel.stream
+    if channel.split is None:
+        return r * channel.stream
+    weight, force = channel.split
+    if force is None:
+        return weight
+    return r * force if weight is None else weight + r * force
 
 
 @dataclass
@@ -118,11 +138,17 @@ def build_vehicle(
         scale=scale,
         init=init,
         seed=seed,
+        mass=nn.Input("mass") if spec.vehicle.trip_mass else None,
     )
     kinds = registry.present(spec)
     built: dict[str, ch.Channel] = {k.name: k.build(ctx) for k in kinds}
-    streams = {n: c.stream for n, c in built.items()}
-    inv_m = ch.inverse_mass_factor(ctx)
+    r = ch.mass_ratio(ctx)
+    if r is None:
+        streams = {n: c.stream for n, c in built.items()}
+        inv_m = ch.inverse_mass_factor(ctx)
+    else:  # eq. (18) at the declared trip mass
+        streams = {k.name: at_trip_mass(k, built[k.name], r) for k in kinds}
+        inv_m = ch.inverse_mass_factor_at_trip_mass(ctx, r)
     a_fir = momentum_balance({k.name: streams[k.name] for k in kinds if k.backbone}, inverse_mass_factor=inv_m)
     a_hat = momentum_balance(streams, inverse_mass_factor=inv_m)
 

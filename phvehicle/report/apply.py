@@ -21,6 +21,22 @@ from phvehicle.report.run import write_text
 
 
 
+def at_declared_mass(run: LoadedRun, drive: Drive) -> LoadedRun:
+    """The run whose balance reads the drive's declared trip mass (docs/equations.md, "A declared trip mass"):
+    a run fitted at the nominal mass is rebuilt with the same parameters and `[vehicle] trip_mass` on; a run
+    fitted with declared masses applied to data without one is at the nominal mass (r = 1)."""
+    if not drive.has("mass") or run.spec.vehicle.trip_mass:
+        return run
+    from dataclasses import replace
+
+    from phvehicle.models.vehicle import build_vehicle
+
+    spec = run.spec.with_trip_mass(True)
+    model = build_vehicle(spec, run.model.scales, run.model.parameter_values(),
+                          seed=int(run.state.get("seed", 7)), with_losses=False)
+    return replace(run, spec=spec, model=model)
+
+
 def _prepared(run: LoadedRun, drive: Drive):
     if not drive.acc_derived:  # the logger's delay found at fit; a target derived from the speed has none
         drive = shift_acc(drive, int(run.state.get("acc_lag_samples", 0)))
@@ -76,7 +92,7 @@ def _outside_warning(flag: np.ndarray) -> list[str]:
 
 def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive."""
-    run = load_run(root)
+    run = at_declared_mass(load_run(root), drive)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     warnings += _target_warnings(run, drive)
@@ -101,12 +117,12 @@ def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
 
 def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, list[str]]:
     """Per sample: time, a_hat, a_fir and every channel force [N]; written atomically."""
-    run = load_run(root)
+    run = at_declared_mass(load_run(root), drive)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     warnings += _target_warnings(run, drive)
     out = ev.outputs_at(run.model, prep, ends)
-    F = forces(out, run.spec.mass)
+    F = forces(out, ev.mass_at(run.model, prep, ends))
     gamma = ev.mass_factor_at(run.model, prep, ends)
     outside = _outside(run, prep, ends)
     warnings += _outside_warning(outside)

@@ -8,7 +8,7 @@ import numpy as np
 
 from phvehicle.datasets.preprocessing import Prepared
 from phvehicle.datasets.windows import contiguous_runs
-from phvehicle.models.channels import inverse_mass_factor_at
+from phvehicle.models.channels import balance_factors_at
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.freerun import free_run
 from phvehicle.models.postprocess import diagnostics, forces
@@ -36,9 +36,16 @@ def longest_run(ends: np.ndarray) -> np.ndarray:
 
 
 def mass_factor_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> np.ndarray:
-    """gamma_m(G_k) at the window ends (eq. 18); ones for the paper's static mass."""
-    inv = inverse_mass_factor_at(vm.spec, prep.series(), ends)
+    """M_eff / m at the window ends: gamma_m(G_k) of eq. (18) at the nominal mass, 1 + (gamma_m - 1) M / m at a
+    declared trip mass m; ones for the paper's static mass."""
+    inv = balance_factors_at(vm.spec, prep.series(), ends)[1]
     return np.ones(len(ends)) if inv is None else 1.0 / inv
+
+
+def mass_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> float | np.ndarray:
+    """The mass m each window's forces are F_c = m a_c of: the declared trip mass, else the nominal M."""
+    r = balance_factors_at(vm.spec, prep.series(), ends)[0]
+    return vm.spec.mass if r is None else vm.spec.mass / r
 
 
 def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,
@@ -50,12 +57,12 @@ def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,
     grade = prep.grade[ends] if prep.grade is not None else None
     values = vm.parameter_values()
     gamma = mass_factor_at(vm, prep, ends)
-    whole = diagnostics(out, v[ends], grade, None, vm.spec.mass, prep.drive.dt, values, vm.params, gamma)
+    whole = diagnostics(out, v[ends], grade, None, mass_at(vm, prep, ends), prep.drive.dt, values, vm.params, gamma)
     run = longest_run(ends)
     idx = np.searchsorted(ends, run)
     sub = {k: np.asarray(a)[idx] for k, a in out.items()}
     alt = prep.altitude[run] if prep.altitude is not None else None
-    local = diagnostics(sub, v[run], grade[idx] if grade is not None else None, alt, vm.spec.mass,
+    local = diagnostics(sub, v[run], grade[idx] if grade is not None else None, alt, mass_at(vm, prep, run),
                         prep.drive.dt, values, vm.params, mass_factor_at(vm, prep, run))
     for key in ("storage_rate_vs_port_power_rms_W", "storage_rate_vs_port_power_corr", "energy"):
         whole[key] = local[key]
@@ -72,7 +79,7 @@ def truth_comparison(vm: VehicleModel, prep: Prepared, ends: np.ndarray, outputs
     if not truth and not any(c in frame.columns for c in true_forces.values()):
         return None
     M = vm.spec.mass
-    F = forces(outputs, M)
+    F = forces(outputs, mass_at(vm, prep, ends))
     out: dict[str, Any] = {"noise_std": truth.get("accel_noise_std_mps2")}
     floor = truth.get("floor") or {}
     if floor.get("floor_mps2"):  # what no model of the logged signals can predict (docs/simulator.md)

@@ -179,7 +179,8 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
     diag["max_clamp"] = result.max_clamp
     free, v_free = ev.freerun_metrics(vm, prep, ev.longest_run(ends.val_all))
     truth = ev.truth_comparison(vm, prep, ends.val, out_val, result.values)
-    ranges = ev.input_ranges(prep, prep.splits.train, vm.input_names)
+    # a declared trip mass enters by physics, not by a learnt map: no extrapolation guard on it
+    ranges = ev.input_ranges(prep, prep.splits.train, [n for n in vm.input_names if n != "mass"])
     extrapolation = {"input_ranges": ranges,
                      **ev.extrapolation_summary(ev.outside_range(prep, ends.val, ranges, vm.windows), len(ends.val))}
     weak = ev.unfitted_gears(prep, ends.val_all, result.gear_windows, MIN_GEAR_WINDOWS)

@@ -188,7 +188,7 @@ def _setup(drive: Drive, spec: ModelSpec, cfg: TrainConfig) -> _Setup:
     early = checks.fit_data_checks(drive, cfg, spec)  # data that no spec can fit is refused first
     drive, lag = align_acc(drive, cfg.acc_lag)
     resolution = resolve_spec(spec, drive)
-    spec = resolution.spec
+    spec = resolution.spec.with_trip_mass(True) if drive.has("mass") else resolution.spec  # tripmass.py
     drive = complete_drive(spec, drive)
     check_drive(spec, drive)
     prep = prepare(drive, spec.grade.smoothing_m, split=cfg.split, acc_frame=cfg.acc_frame)

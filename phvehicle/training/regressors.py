@@ -4,7 +4,9 @@ Phi = sum over the backbone channel kinds c of sign_c Phi_c (`registry`): each k
 columns of its parameters, in the graph's order (the gear kernels wd_g<G>, active only in their gear;
 the road terms 1, v~, v~^2; the brake window; in local_window grade mode the altitude-window weights
 and their bias), and a fixed term for a channel without parameters (a profile grade, moved to the
-target side). With a mass factor every row is divided by gamma_m(G_k) (eq. 18 amended).
+target side). With a mass factor every row is divided by gamma_m(G_k) (eq. 18 amended). At a declared trip
+mass m the columns of the mass-independent forces are multiplied by r = M / m and every row divided by
+1 + (gamma_m - 1) r (docs/equations.md, "A declared trip mass").
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from phvehicle.datasets.windows import make_windows
-from phvehicle.models.channels import ParamInfo, inverse_mass_factor_at
+from phvehicle.models.channels import ParamInfo, balance_factors_at
 from phvehicle.models.registry import kind, present
 from phvehicle.models.spec import ModelSpec
 
@@ -54,10 +56,14 @@ def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[
     cols: list[np.ndarray] = []
     blocks: dict[str, slice] = {}
     fixed = np.zeros(len(ends))
+    r, inv = balance_factors_at(spec, series, ends)
     for k in kinds:
         # each kind sees the windows it asked for (the newest samples of the shared one), oldest first
         w = {name: shared[name][:, shared[name].shape[1] - n:] for name, n in wanted[k.name].items()}
         pieces, fixed_c = k.regressors(spec, w, scales)
+        if r is not None and not k.weight:  # a force's columns at the trip mass: times M / m (at_trip_mass)
+            pieces = [(name, b if name in k.weight_params else b * r[:, None]) for name, b in pieces]
+            fixed_c = None if fixed_c is None else fixed_c * r
         for name, block in pieces:
             start = sum(c.shape[1] for c in cols)
             cols.append(block if k.sign > 0 else -block)
@@ -65,7 +71,6 @@ def backbone_regressors(spec: ModelSpec, scales: dict[str, float], series: dict[
         if fixed_c is not None:
             fixed = fixed + (fixed_c if k.sign > 0 else -fixed_c)
     phi = np.hstack(cols) if cols else np.zeros((len(ends), 0))
-    inv = inverse_mass_factor_at(spec, series, ends)
     if inv is not None:
         phi, fixed = phi * inv[:, None], fixed * inv
     return Regression(phi, fixed, blocks)

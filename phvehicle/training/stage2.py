@@ -19,7 +19,7 @@ import numpy as np
 
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.features import FEATURE_INPUT, split_first_layer, stack_first_layer
-from phvehicle.models.channels import inverse_mass_factor_at
+from phvehicle.models.channels import balance_factors_at
 from phvehicle.models.frozen import BACKBONE_INPUT, INVERSE_MASS_INPUT, build_frozen
 from phvehicle.models.projected import ProjectedAdam
 from phvehicle.models.vehicle import TARGET, VehicleModel
@@ -47,7 +47,9 @@ class ResidualSet:
 def residual_set(vm: VehicleModel, z: np.ndarray, series: Mapping[str, np.ndarray], ends: np.ndarray) -> ResidualSet:
     """The set at `ends`: `z` holds z_k at those ends; a_FIR comes from `vm`'s backbone."""
     a_fir = run_graph(vm, graph_windows(vm, series, ends))["a_fir"]
-    return ResidualSet(z, a_fir, np.asarray(series[TARGET])[ends], inverse_mass_factor_at(vm.spec, series, ends))
+    r, inv = balance_factors_at(vm.spec, series, ends)
+    factor = inv if r is None else (r if inv is None else r * inv)  # the residual is a force (at_trip_mass)
+    return ResidualSet(z, a_fir, np.asarray(series[TARGET])[ends], factor)
 
 
 def first_layer_layout(vm: VehicleModel) -> dict[str, int]:
