@@ -183,11 +183,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = run_parser(sub, "evaluate", "metrics and diagnostics of a trained run on new data",
                     "Evaluate a run folder on a drive log (all moving samples).", data=True)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    _adapt_mass_option(p)
+    p.add_argument("--mass-figure", type=Path, metavar="FILE.png", help="with --adapt-mass: write the mass trace")
 
     p = run_parser(sub, "predict", "per-sample acceleration and channel forces of a run on data",
                     "Write a CSV with a_hat and every channel force [N] per sample.", data=True)
     p.add_argument("--out", type=Path, required=True, help="output CSV file")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    _adapt_mass_option(p)
 
     p = run_parser(sub, "export", "export a run's model to standalone torch, ONNX or nnodely JSON",
                     "Export the inference model of a run folder.", data=False)
@@ -201,3 +204,9 @@ def version() -> str:
     from phvehicle import __version__
 
     return __version__
+
+
+def _adapt_mass_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--adapt-mass", action="store_true",
+                   help="estimate each trip's mass online (recursive least squares with forgetting, from the samples "
+                        "before each one) and report the adapted predictions beside the nominal-mass ones")

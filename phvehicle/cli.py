@@ -302,12 +302,18 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from phvehicle.report.apply import evaluate_run
 
-    info = evaluate_run(args.run, _load(args))
+    if args.mass_figure is not None and not args.adapt_mass:
+        raise ValueError("--mass-figure needs --adapt-mass")
+    info = evaluate_run(args.run, _load(args), adapt_mass=args.adapt_mass, mass_figure=args.mass_figure)
     if args.json:
         _print_json(info)
         return 0
     print(f"{info['data']}: {info['windows']} moving windows")
-    print(f"  RMSE proposed {info['rmse']['proposed']:.4f}, structured FIR {info['rmse']['structured_fir']:.4f} m/s^2")
+    print("  RMSE " + ", ".join(f"{k.replace('_', ' ')} {x:.4f}" for k, x in info["rmse"].items()) + " m/s^2")
+    if "mass_adaptation" in info:
+        a = info["mass_adaptation"]
+        print("  RMSE with the mass adapted online " + ", ".join(f"{k.replace('_', ' ')} {x:.4f}" for k, x in a["rmse_adapted"].items())
+              + " m/s^2; final estimates " + ", ".join(f"{t} {m:.0f} kg" for t, m in a["final_mass_kg"].items()))
     d = info["diagnostics"]
     print(f"  dissipativity violations {d['dissipativity_violations']}, power-identity error "
           f"{d['power_identity_rms_error_W']:.3g} W, residual power RMS {d['residual_power_rms_W']:.1f} W")
@@ -328,7 +334,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise RunError(f"{out}: is a folder; --out must be a CSV file path")
     if out.exists() and not args.force:
         raise RunError(f"{out}: already exists; use --force to overwrite")
-    n, warnings = predict_run(args.run, _load(args), out)
+    n, warnings = predict_run(args.run, _load(args), out, adapt_mass=args.adapt_mass)
     print(f"wrote {out}: {n} samples")
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)

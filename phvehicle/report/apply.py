@@ -90,8 +90,11 @@ def _outside_warning(flag: np.ndarray) -> list[str]:
             "training range: the model extrapolates there (column flag_outside_training_range)"]
 
 
-def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
-    """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive."""
+def evaluate_run(root: str | Path, drive: Drive, *, adapt_mass: bool = False,
+                 mass_figure: Path | None = None) -> dict[str, Any]:
+    """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive.
+    With `adapt_mass`, also each trip's mass estimated online and the adapted RMSE (`report.adaptation`), and the
+    mass trace written to `mass_figure` when given."""
     run = at_declared_mass(load_run(root), drive)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
@@ -103,11 +106,28 @@ def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     flags = ev.outside_range(prep, ends[moving], run.state.get("input_ranges", {}), run.model.windows)
     extrapolation = ev.extrapolation_summary(flags, int(moving.sum()))
     warnings += _outside_warning(_outside(run, prep, ends[moving]))
+    rmse = {"proposed": ev.rmse(out["a_hat"][moving], y[moving]),
+            "structured_fir": ev.rmse(out["a_fir"][moving], y[moving])}
+    if run.blackbox is not None:
+        rmse["blackbox"] = ev.rmse(ev.outputs_at(run.blackbox, prep, ends)["a_bb"][moving], y[moving])
+    stretch = ev.longest_run(ends)  # as fit's free run over val_all: stops included
+    free = {"proposed": ev.freerun_metrics(run.model, prep, stretch)[0],
+            **ev.freerun_models(run.model, run.blackbox, prep, stretch)}
+    adaptation = None
+    if adapt_mass:
+        from phvehicle.report.adaptation import adaptation_block, adapted, write_mass_figure
+
+        traces = adapted(run, prep, ends, moving)
+        adaptation = adaptation_block(run, prep, ends, moving, y, traces)
+        if mass_figure is not None:
+            truth = (prep.drive.truth or {}).get("mass_kg")  # the simulator's truth.json (of the first trip)
+            write_mass_figure(mass_figure, prep, ends, traces["proposed"], run.spec.mass, truth)
     return {
         "run": str(run.paths.root), "data": drive.source, "windows": int(moving.sum()),
         "b_star_from_run": run.b_star,
-        "rmse": {"proposed": ev.rmse(out["a_hat"][moving], y[moving]),
-                 "structured_fir": ev.rmse(out["a_fir"][moving], y[moving])},
+        "rmse": rmse,
+        **({"mass_adaptation": adaptation} if adaptation is not None else {}),
+        "free_run": free,
         "diagnostics": ev.port_diagnostics(run.model, prep, ends, out) | {"max_clamp": run.max_clamp},
         "extrapolation": extrapolation,
         "truth": ev.truth_comparison(run.model, prep, ends[moving], {k: v[moving] for k, v in out.items()}, values),
@@ -115,8 +135,9 @@ def evaluate_run(root: str | Path, drive: Drive) -> dict[str, Any]:
     }
 
 
-def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, list[str]]:
-    """Per sample: time, a_hat, a_fir and every channel force [N]; written atomically."""
+def predict_run(root: str | Path, drive: Drive, out_csv: Path, *, adapt_mass: bool = False) -> tuple[int, list[str]]:
+    """Per sample: time, a_hat, a_fir and every channel force [N]; written atomically. With `adapt_mass` also
+    `a_hat_adapted` and `mass_adapted_kg`, the mass estimated from the samples before each one."""
     run = at_declared_mass(load_run(root), drive)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
@@ -126,11 +147,19 @@ def predict_run(root: str | Path, drive: Drive, out_csv: Path) -> tuple[int, lis
     gamma = ev.mass_factor_at(run.model, prep, ends)
     outside = _outside(run, prep, ends)
     warnings += _outside_warning(outside)
+    extra = {}
+    if adapt_mass:
+        from phvehicle.report.adaptation import adapted
+
+        use = (prep.drive.column("vel")[ends] >= run.min_speed_mps) & ~flag
+        trace = adapted(run, prep, ends, use)["proposed"]
+        extra = {"a_hat_adapted": trace.a_hat, "mass_adapted_kg": trace.mass_kg}
     table = pd.DataFrame({
         "time": prep.drive.frame["time"].to_numpy()[ends],
         "vel": prep.drive.column("vel")[ends],
         "acc_corrected": prep.acc_bar[ends],
-        "a_hat": out["a_hat"], "a_fir": out["a_fir"],
+        "a_hat": out["a_hat"], "a_fir": out["a_fir"], **extra,
+        **({"a_bb": ev.outputs_at(run.blackbox, prep, ends)["a_bb"]} if run.blackbox is not None else {}),
         **{f"F_{name}_N": f for name, f in F.channels.items()},
         **({"mass_factor": gamma} if np.any(gamma != 1.0) else {}),
         "flag_unfitted_gear": flag.astype(int),

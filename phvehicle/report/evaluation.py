@@ -134,15 +134,17 @@ def road_load_coefficients(values: Mapping[str, np.ndarray], scales: Mapping[str
     return A, C
 
 
-def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
-    """Closed-loop speed RMSE over 10 s horizons and over the whole stretch (from the measured start)."""
+def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray, output: str = "a_hat"
+                    ) -> tuple[dict[str, Any], np.ndarray]:
+    """Closed-loop speed RMSE over 10 s horizons and over the whole stretch (from the measured start), of the
+    graph output `output` (a_hat: the proposed model; a_fir: the structured FIR; a_bb of `models.blackbox`)."""
     dt = prep.drive.dt
     series = prep.series()
     v = series["vel"][ends]
     if "vel" not in vm.windows:  # no channel reads the speed: the free run is the open-loop integral
         return {"horizon_s": HORIZON_S, "vel_rmse_horizon_mps": None, "vel_rmse_whole_mps": None,
                 "vel_final_error_whole_mps": None, "note": "the model does not read the speed"}, v.copy()
-    predict = _fast_predict(vm)
+    predict = _fast_predict(vm) if output == "a_hat" else (lambda w: run_graph(vm, w)[output])
     whole = free_run(vm, series, ends, dt, predict=predict)
     horizon = free_run(vm, series, ends, dt, horizon=int(round(HORIZON_S / dt)), predict=predict)
     return {
@@ -153,6 +155,15 @@ def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> tuple
         "picard_sweeps_max": max(whole.sweeps, horizon.sweeps),
         "picard_max_change_mps": max(whole.max_change, horizon.max_change),
     }, whole.v
+
+
+def freerun_models(vm: VehicleModel, blackbox: VehicleModel | None, prep: Prepared, ends: np.ndarray
+                   ) -> dict[str, dict[str, Any]]:
+    """`freerun_metrics` of the structured FIR and of the black box (when there is one) on the same stretch."""
+    out = {"structured_fir": freerun_metrics(vm, prep, ends, "a_fir")[0]}
+    if blackbox is not None:
+        out["blackbox"] = freerun_metrics(blackbox, prep, ends, "a_bb")[0]
+    return out
 
 
 def _fast_predict(vm: VehicleModel) -> Any:

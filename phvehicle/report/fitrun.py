@@ -16,6 +16,7 @@ from phvehicle.models.postprocess import storage
 from phvehicle.models.registry import kind, kinds
 from phvehicle.models.spec import spec_to_toml
 from phvehicle.report import evaluation as ev
+from phvehicle.report.blackbox_files import write_blackbox
 from phvehicle.report.markdown import render_report
 from phvehicle.report.plotdata import PlotData
 from phvehicle.report.roadload_figure import point_from_metrics, write_road_load
@@ -200,6 +201,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         fused.export_fused(infer, paths.export)
     except export.ExportError as exc:  # a residual feature the folding does not cover: the other exports stand
         warnings.append(f"fused evaluator not exported: {exc}")
+    bb = write_blackbox(paths, result.spec, prep.scales, result.blackbox)
     write_text(paths.spec, spec_text)
     t_export = time.perf_counter() - t0
     say(f"exported nnodely JSON, standalone torch, ONNX and the fused evaluator in {t_export:.1f} s")
@@ -238,6 +240,7 @@ def write_fit_run(result: FitResult, paths: RunPaths, *, data: dict[str, Any], s
         "extrapolation": extrapolation,
         "acc_alignment": result.acc_lag.to_dict() if result.acc_lag is not None else None,
         "free_run": free,
+        "free_run_models": ev.freerun_models(vm, bb, prep, ev.longest_run(ends.val_all)),
         "stage1": stage1_block(result),
         "uncertainty": unc,
         "config": result.config.to_dict(),

@@ -21,6 +21,7 @@ class LoadedRun:
     model: VehicleModel
     state: dict[str, Any]
     max_clamp: float
+    blackbox: VehicleModel | None = None  # the baseline on raw windows (`models.blackbox`); None: fitted without it
 
     @property
     def b_star(self) -> float:
@@ -57,4 +58,6 @@ def load_run(root: str | Path) -> LoadedRun:
         raise RunError(f"{paths.state}: parameters {sorted(unknown)} do not belong to the run's model spec")
     values, worst = clamp_parameters(values, template.params)
     model = build_vehicle(spec, state["scales"], values, seed=int(state.get("seed", 7)), with_losses=False)
-    return LoadedRun(paths, spec, model, state, worst)
+    from phvehicle.report.blackbox_files import read_blackbox
+
+    return LoadedRun(paths, spec, model, state, worst, read_blackbox(paths, spec, state["scales"]))

@@ -26,7 +26,7 @@ from phvehicle.training.nnfit import History, Progress, load_table, train
 @nnadapter.quietly
 def build_blackbox(spec: ModelSpec, scales: dict[str, float], dim: int, seed: int) -> VehicleModel:
     """a_bb = MLP(z_k) over the residual's features (`features.FeatureMap`, `dim` columns) with its
-    hidden sizes; one loss 'bb' (normalised MSE)."""
+    hidden sizes; one loss 'bb' (normalised MSE). The run keeps it as `models.blackbox` builds it on raw windows."""
     nn.clearNames()
     out, params = ch.mlp(feature_input(dim), spec.residual.hidden, "bb", np.random.default_rng(seed),
                          zero_last=False, owner="blackbox", init={})
@@ -66,6 +66,8 @@ class BlackboxResult:
     outputs: dict[str, np.ndarray]  # "train" | "val" | "val_all" -> a_bb per window
     history: History
     seconds: float
+    values: dict[str, np.ndarray] | None = None  # the trained MLP over z (first layer `bb_W1_z`)
+    layout: dict[str, int] | None = None  # rows of z per feature group (`FeatureMap.layout`)
 
 
 def run_blackbox(spec: ModelSpec, prep: Any, ends: Any, cfg: TrainConfig, progress: Progress | None = None) -> BlackboxResult:
@@ -92,7 +94,7 @@ def run_blackbox(spec: ModelSpec, prep: Any, ends: Any, cfg: TrainConfig, progre
         return np.concatenate(parts) if parts else np.zeros(0)
 
     outputs = {name: predict(getattr(ends, name)) for name in ("train", "val", "val_all")}
-    return BlackboxResult(outputs, history, time.perf_counter() - t0)
+    return BlackboxResult(outputs, history, time.perf_counter() - t0, bb.parameter_values(), dict(zmap.layout))
 
 
 def blackbox_job(spec: ModelSpec, prep: Any, ends: Any, cfg: TrainConfig, *, inbox: Any = None) -> BlackboxResult:
