@@ -98,6 +98,7 @@ def main() -> None:
                            mass_figure=out / "mass_trace.png")
     a = adapted["mass_adaptation"]
     cases["payload_adapted"] = {**scores(adapted), **{f"rmse_{k}": v for k, v in a["rmse_adapted"].items()},
+                                "freerun10s_proposed": a["free_run_adapted"]["vel_rmse_horizon_mps"],
                                 "final_mass_kg": a["final_mass_kg"]}
     for c in cases.values():  # the ratios the acceptance is written in
         if c.get("rmse_blackbox"):
@@ -106,7 +107,7 @@ def main() -> None:
     result = {"seed": args.seed, "minutes_per_trip": args.minutes, "train_trips": args.train,
               "held_trips": args.held, "payload_kg": args.payload, "nominal_kg": sims["nominal_kg"],
               "true_mass_kg": sims["true_mass_kg"], "fit_rmse_val": fit_metrics["rmse_val"], "cases": cases,
-              "note": "the free run of the adapted case is at the nominal mass (the adaptation scores one step only)"}
+              "note": "adapted case: the FIR's and the black box's free runs are at the nominal mass (not adapted)"}
     (out / "generalization.json").write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
 

@@ -93,6 +93,7 @@ def test_evaluate_adapt_mass_reports_both_rmses_and_writes_the_figure(fitted_run
     assert set(a["rmse_adapted"]) == {"proposed", "structured_fir"} and all(0 < x < 1 for x in a["rmse_adapted"].values())
     (trip, m), = a["final_mass_kg"].items()
     assert 0.4 * a["nominal_mass_kg"] < m < 2.5 * a["nominal_mass_kg"]
+    assert 0 < a["free_run_adapted"]["vel_rmse_horizon_mps"] < 5 and a["free_run_adapted"]["picard_max_change_mps"] < 1e-4
     assert fig.stat().st_size > 1000
     assert main(["evaluate", str(fitted_run), str(short_drive_dir / "drive.csv"), "--mass-figure", str(fig)]) == 2
     assert "--mass-figure needs --adapt-mass" in capsys.readouterr().err

@@ -43,12 +43,24 @@ def adapted(run: Any, prep: Any, ends: np.ndarray, use: np.ndarray) -> dict[str,
     return out
 
 
+def adapted_free_run(run: Any, prep: Any, ends: np.ndarray, trace: massadapt.MassTrace) -> dict[str, Any]:
+    """`free_run` of the proposed model with the adapted mass as the declared one: window k at M / r_{k-1}, the
+    estimate from the windows before it (the free run restarts from the measured speed, the mass from the trace)."""
+    spec = run.spec.with_trip_mass(True)
+    vm = build_vehicle(spec, run.model.scales, run.model.parameter_values(), with_losses=False)
+    mass = np.full(prep.drive.n, float(spec.mass))
+    mass[ends] = trace.mass_kg
+    return ev.freerun_metrics(vm, prep, ev.longest_run(ends), series={**prep.series(), "mass": mass})[0]
+
+
 def adaptation_block(run: Any, prep: Any, ends: np.ndarray, scored: np.ndarray, y: np.ndarray,
                      traces: dict[str, massadapt.MassTrace]) -> dict[str, Any]:
-    """RMSE adapted and at the nominal mass side by side, and each trip's final estimate."""
+    """RMSE adapted and at the nominal mass side by side, each trip's final estimate, and the proposed model's
+    free run at the adapted mass."""
     trips = prep.drive.trip_index()[ends]
     names = [t.source for t in prep.drive.trip_list()]  # a trip's file name alone may repeat (trip-NN/drive.csv)
     return {
+        "free_run_adapted": adapted_free_run(run, prep, ends, traces["proposed"]),
         "forgetting": massadapt.FORGETTING, "prior_std_ratio": massadapt.PRIOR_STD,
         "rmse_adapted": {k: ev.rmse(t.a_hat[scored], y[scored]) for k, t in traces.items()},
         "final_mass_kg": {names[int(i)]: m for i, m in zip(np.unique(trips), traces["proposed"].final_mass(trips))},

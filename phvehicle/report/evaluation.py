@@ -134,12 +134,13 @@ def road_load_coefficients(values: Mapping[str, np.ndarray], scales: Mapping[str
     return A, C
 
 
-def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray, output: str = "a_hat"
-                    ) -> tuple[dict[str, Any], np.ndarray]:
+def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray, output: str = "a_hat",
+                    series: Mapping[str, np.ndarray] | None = None) -> tuple[dict[str, Any], np.ndarray]:
     """Closed-loop speed RMSE over 10 s horizons and over the whole stretch (from the measured start), of the
-    graph output `output` (a_hat: the proposed model; a_fir: the structured FIR; a_bb of `models.blackbox`)."""
+    graph output `output` (a_hat: the proposed model; a_fir: the structured FIR; a_bb of `models.blackbox`);
+    `series` replaces `prep.series()` (an adapted mass)."""
     dt = prep.drive.dt
-    series = prep.series()
+    series = prep.series() if series is None else series
     v = series["vel"][ends]
     if "vel" not in vm.windows:  # no channel reads the speed: the free run is the open-loop integral
         return {"horizon_s": HORIZON_S, "vel_rmse_horizon_mps": None, "vel_rmse_whole_mps": None,
