@@ -357,6 +357,8 @@ def cmd_export(args: argparse.Namespace) -> int:
               "fused": fused.export_fused}[args.format]
     path = writer(export.inference_model(run.model, workspace=out), out)
     print(path)
+    if run.blackbox is not None and args.format in ("torch", "onnx"):  # the run's black box beside it (docs/export.md)
+        print(writer(run.blackbox, out, "blackbox"))
     return 0
 
 

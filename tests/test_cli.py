@@ -84,12 +84,13 @@ def test_predict_writes_forces_that_sum_to_the_balance(fitted_run, short_drive_d
     assert main(["predict", str(fitted_run), str(short_drive_dir / "drive.csv"), "--out", str(out)]) == 2
 
 
-@pytest.mark.parametrize("fmt, name", [("torch", "vehicle.py"), ("onnx", "vehicle.onnx"), ("json", "vehicle.json"),
-                                       ("fused", "vehicle_fused.pt")])
-def test_export_writes_only_into_the_folder(fitted_run, tmp_path, fmt, name):
+@pytest.mark.parametrize("fmt, names", [("torch", ["blackbox.py", "vehicle.py"]), ("onnx", ["blackbox.onnx", "vehicle.onnx"]),
+                                        ("json", ["vehicle.json"]), ("fused", ["vehicle_fused.pt"])])
+def test_export_writes_only_into_the_folder(fitted_run, tmp_path, fmt, names):
+    """The vehicle, and for torch and ONNX the run's black box beside it (docs/export.md)."""
     out = tmp_path / fmt
     assert main(["export", str(fitted_run), "--format", fmt, "--out", str(out)]) == 0
-    assert sorted(p.name for p in out.iterdir()) == [name]
+    assert sorted(p.name for p in out.iterdir()) == names
 
 
 def test_profile_grade_model_refuses_benchmark_format(fitted_run, tmp_path, capsys):
