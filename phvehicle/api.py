@@ -51,14 +51,12 @@ def as_drive(data: DriveLike | Iterable[DriveLike], columns: Mapping[str, str] |
     cmap = parse_column_map(columns) if isinstance(columns, str) else (dict(columns) if columns else None)
     if isinstance(data, (str, Path)):
         path = Path(data)
-        if path.is_file() and path.suffix.lower() == ".csv" and _is_manifest(path):
-            from phvehicle.fleet.inputs import read_inputs
-            from phvehicle.fleet.loading import load_vehicle
+        from phvehicle.fleet.manifest_data import is_manifest, load_manifest_drive
 
-            vehicles = read_inputs(path)
-            if len(vehicles) != 1:
-                raise ValueError(f"{path}: manifest lists {len(vehicles)} vehicles; fit one at a time (or `phvehicle fleet`)")
-            return load_vehicle(vehicles[0], columns if isinstance(columns, str) else None)[0]
+        if is_manifest(path):  # one vehicle's trips, with their trip_mass_kg
+            col_text = columns if isinstance(columns, str) else (
+                ",".join(f"{k}={v}" for k, v in columns.items()) if columns else None)
+            return load_manifest_drive(path, col_text)
         return load_drive(path, cmap)
     items = list(data)
     if items and all(isinstance(d, (str, Path)) for d in items):
@@ -69,12 +67,6 @@ def as_drive(data: DriveLike | Iterable[DriveLike], columns: Mapping[str, str] |
             ",".join(f"{k}={v}" for k, v in columns.items()) if columns else None)
         return load_vehicle(Vehicle("data", tuple(Trip(Path(p)) for p in items)), col_text)[0]
     raise TypeError("expected a Drive (phvehicle.load_drive), a DataFrame, a log path, a manifest CSV, or a list of log paths")
-
-
-def _is_manifest(path: Path) -> bool:
-    first = path.read_text(encoding="utf-8-sig", errors="replace").split("\n", 1)[0].lower()
-    cols = [c.strip() for c in first.split(",")]
-    return "vehicle" in cols and "path" in cols
 
 
 class VehicleModel:
@@ -199,12 +191,16 @@ class VehicleModel:
         run = self._fitted()
         return free_run_speed(run, as_drive(data, columns), v0)
 
-    def evaluate(self, data: DriveLike, columns: Mapping[str, str] | str | None = None) -> dict[str, Any]:
-        """RMSE and port diagnostics on new data (the `phvehicle evaluate --json` object)."""
+    def evaluate(self, data: DriveLike, columns: Mapping[str, str] | str | None = None, *, adapt_mass: bool = False,
+                 mass_figure: str | Path | None = None) -> dict[str, Any]:
+        """RMSE of the proposed model, the structured FIR and the black box, and the port diagnostics, on new data
+        (the `phvehicle evaluate --json` object); `adapt_mass` adds each trip's mass estimated online, strictly
+        causally (models/massadapt.py), and the RMSE at it; `mass_figure` writes the mass trace."""
         from phvehicle.report.apply import evaluate_run
 
         run = self._fitted()
-        return evaluate_run(run, as_drive(data, columns))
+        return evaluate_run(run, as_drive(data, columns), adapt_mass=adapt_mass,
+                            mass_figure=Path(mass_figure) if mass_figure is not None else None)
 
     # -- files --------------------------------------------------------------------------------------
 
@@ -230,9 +226,10 @@ class VehicleModel:
         model.result_ = None
         return model
 
-    def export(self, out: str | Path, format: str = "torch") -> Path:
+    def export(self, out: str | Path, format: str = "torch") -> list[Path]:
         """The inference model as a standalone torch module, ONNX, nnodely JSON or the fused TorchScript
-        evaluator (docs/export.md); returns the written path."""
+        evaluator (docs/export.md), and for torch and ONNX the run's black box beside it; returns the written
+        paths, the model's first."""
         from phvehicle.models import export, fused
         from phvehicle.report.run import check_out_dir
 
@@ -249,7 +246,10 @@ class VehicleModel:
             raise RunError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
         writer = {"torch": export.export_torch, "onnx": export.export_onnx, "json": export.save_model_json,
                   "fused": fused.export_fused}[format]
-        return writer(export.inference_model(run.model, workspace=out), out)
+        paths = [Path(writer(export.inference_model(run.model, workspace=out), out))]
+        if run.blackbox is not None and format in ("torch", "onnx"):
+            paths.append(Path(writer(run.blackbox, out, "blackbox")))
+        return paths
 
 
 def inspect_drive(data: DriveLike, columns: Mapping[str, str] | str | None = None, *, split: str = "auto",

@@ -33,9 +33,14 @@ def _on_signal(signum: int, frame: Any) -> None:
 
 def _load(args: argparse.Namespace, path: Path | None = None) -> Any:
     from phvehicle.datasets.io import load_drive, parse_column_map
+    from phvehicle.fleet.manifest_data import is_manifest, load_manifest_drive
 
     cmap = parse_column_map(args.columns)
-    drive = load_drive(path or args.data, cmap, drop_invalid=args.drop_invalid)
+    source = path or args.data
+    if is_manifest(source):  # one vehicle's trips, with their trip_mass_kg
+        drive = load_manifest_drive(source, args.columns, drop_invalid=args.drop_invalid)
+    else:
+        drive = load_drive(source, cmap, drop_invalid=args.drop_invalid)
     for name, column in (cmap or {}).items():  # the protocol never reads truth: say so when a user maps it in
         if isinstance(column, str) and column.startswith("true_"):
             drive.notes.append(f"--columns {name}={column}: '{column}' is the simulator's ground truth, not a "
@@ -248,12 +253,18 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from phvehicle.api import VehicleModel
 
-    info = VehicleModel.load(args.run).evaluate(_load(args))
+    if args.mass_figure is not None and not args.adapt_mass:
+        raise ValueError("--mass-figure needs --adapt-mass")
+    info = VehicleModel.load(args.run).evaluate(_load(args), adapt_mass=args.adapt_mass, mass_figure=args.mass_figure)
     if args.json:
         _print_json(info)
         return 0
     print(f"{info['data']}: {info['windows']} moving windows")
-    print(f"  RMSE proposed {info['rmse']['proposed']:.4f}, structured FIR {info['rmse']['structured_fir']:.4f} m/s^2")
+    print("  RMSE " + ", ".join(f"{k.replace('_', ' ')} {x:.4f}" for k, x in info["rmse"].items()) + " m/s^2")
+    if "mass_adaptation" in info:
+        a = info["mass_adaptation"]
+        print("  RMSE with the mass adapted online " + ", ".join(f"{k.replace('_', ' ')} {x:.4f}" for k, x in a["rmse_adapted"].items())
+              + " m/s^2; final estimates " + ", ".join(f"{t} {m:.0f} kg" for t, m in a["final_mass_kg"].items()))
     d = info["diagnostics"]
     print(f"  dissipativity violations {d['dissipativity_violations']}, power-identity error "
           f"{d['power_identity_rms_error_W']:.3g} W, residual power RMS {d['residual_power_rms_W']:.1f} W")
@@ -263,9 +274,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from phvehicle.report.apply import prediction_table
-    from phvehicle.report.loadrun import load_run
-    from phvehicle.report.run import RunError, check_out_dir, write_text
+    from phvehicle.report.apply import predict_run
+    from phvehicle.report.run import RunError, check_out_dir
 
     out = check_out_dir(args.out)
     _refuse_inside_run(out, args.run)
@@ -275,9 +285,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise RunError(f"{out}: is a folder; --out must be a CSV file path")
     if out.exists() and not args.force:
         raise RunError(f"{out}: already exists; use --force to overwrite")
-    table, warnings = prediction_table(load_run(args.run), _load(args))
-    write_text(out, table.to_csv(index=False, float_format="%.6g", lineterminator="\n"))
-    print(f"wrote {out}: {len(table)} samples")
+    n, warnings = predict_run(args.run, _load(args), out, adapt_mass=args.adapt_mass)
+    print(f"wrote {out}: {n} samples")
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return 0
@@ -286,7 +295,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from phvehicle.api import VehicleModel
 
-    print(VehicleModel.load(args.run).export(args.out, format=args.format))
+    for path in VehicleModel.load(args.run).export(args.out, format=args.format):
+        print(path)
     return 0
 
 

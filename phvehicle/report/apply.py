@@ -21,6 +21,22 @@ from phvehicle.report.run import write_text
 
 
 
+def at_declared_mass(run: LoadedRun, drive: Drive) -> LoadedRun:
+    """The run whose balance reads the drive's declared trip mass (docs/equations.md, "A declared trip mass"):
+    a run fitted at the nominal mass is rebuilt with the same parameters and `[vehicle] trip_mass` on; a run
+    fitted with declared masses applied to data without one is at the nominal mass (r = 1)."""
+    if not drive.has("mass") or run.spec.vehicle.trip_mass:
+        return run
+    from dataclasses import replace
+
+    from phvehicle.models.vehicle import build_vehicle
+
+    spec = run.spec.with_trip_mass(True)
+    model = build_vehicle(spec, run.model.scales, run.model.parameter_values(),
+                          seed=int(run.state.get("seed", 7)), with_losses=False)
+    return replace(run, spec=spec, model=model)
+
+
 def _prepared(run: LoadedRun, drive: Drive):
     if not drive.acc_derived:  # the logger's delay found at fit; a target derived from the speed has none
         drive = shift_acc(drive, int(run.state.get("acc_lag_samples", 0)))
@@ -74,13 +90,17 @@ def _outside_warning(flag: np.ndarray) -> list[str]:
             "training range: the model extrapolates there (column flag_outside_training_range)"]
 
 
-def _run(root: str | Path | LoadedRun) -> LoadedRun:
-    return root if isinstance(root, LoadedRun) else load_run(root)
+def _run(root: str | Path | LoadedRun, drive: Drive) -> LoadedRun:
+    """The run (a folder or one already loaded) at the drive's declared trip mass, if it declares one."""
+    return at_declared_mass(root if isinstance(root, LoadedRun) else load_run(root), drive)
 
 
-def evaluate_run(root: str | Path | LoadedRun, drive: Drive) -> dict[str, Any]:
-    """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive."""
-    run = _run(root)
+def evaluate_run(root: str | Path | LoadedRun, drive: Drive, *, adapt_mass: bool = False,
+                 mass_figure: Path | None = None) -> dict[str, Any]:
+    """RMSE (moving samples, v >= the run's min_speed_mps, identified gears) and port diagnostics of a run on a drive.
+    With `adapt_mass`, also each trip's mass estimated online and the adapted RMSE (`report.adaptation`), and the
+    mass trace written to `mass_figure` when given."""
+    run = _run(root, drive)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     warnings += _target_warnings(run, drive)
@@ -91,11 +111,28 @@ def evaluate_run(root: str | Path | LoadedRun, drive: Drive) -> dict[str, Any]:
     flags = ev.outside_range(prep, ends[moving], run.state.get("input_ranges", {}), run.model.windows)
     extrapolation = ev.extrapolation_summary(flags, int(moving.sum()))
     warnings += _outside_warning(_outside(run, prep, ends[moving]))
+    rmse = {"proposed": ev.rmse(out["a_hat"][moving], y[moving]),
+            "structured_fir": ev.rmse(out["a_fir"][moving], y[moving])}
+    if run.blackbox is not None:
+        rmse["blackbox"] = ev.rmse(ev.outputs_at(run.blackbox, prep, ends)["a_bb"][moving], y[moving])
+    stretch = ev.longest_run(ends)  # as fit's free run over val_all: stops included
+    free = {"proposed": ev.freerun_metrics(run.model, prep, stretch)[0],
+            **ev.freerun_models(run.model, run.blackbox, prep, stretch)}
+    adaptation = None
+    if adapt_mass:
+        from phvehicle.report.adaptation import adaptation_block, adapted, write_mass_figure
+
+        traces = adapted(run, prep, ends, moving)
+        adaptation = adaptation_block(run, prep, ends, moving, y, traces)
+        if mass_figure is not None:
+            truth = (prep.drive.truth or {}).get("mass_kg")  # the simulator's truth.json (of the first trip)
+            write_mass_figure(mass_figure, prep, ends, traces["proposed"], run.spec.mass, truth)
     return {
         "run": str(run.paths.root), "data": drive.source, "windows": int(moving.sum()),
         "b_star_from_run": run.b_star,
-        "rmse": {"proposed": ev.rmse(out["a_hat"][moving], y[moving]),
-                 "structured_fir": ev.rmse(out["a_fir"][moving], y[moving])},
+        "rmse": rmse,
+        **({"mass_adaptation": adaptation} if adaptation is not None else {}),
+        "free_run": free,
         "diagnostics": ev.port_diagnostics(run.model, prep, ends, out) | {"max_clamp": run.max_clamp},
         "extrapolation": extrapolation,
         "truth": ev.truth_comparison(run.model, prep, ends[moving], {k: v[moving] for k, v in out.items()}, values),
@@ -103,29 +140,41 @@ def evaluate_run(root: str | Path | LoadedRun, drive: Drive) -> dict[str, Any]:
     }
 
 
-def predict_run(root: str | Path | LoadedRun, drive: Drive, out_csv: Path) -> tuple[int, list[str]]:
-    """Per sample: time, a_hat, a_fir and every channel force [N]; written atomically."""
-    table, warnings = prediction_table(_run(root), drive)
+def predict_run(root: str | Path | LoadedRun, drive: Drive, out_csv: Path, *,
+                adapt_mass: bool = False) -> tuple[int, list[str]]:
+    """Per sample: time, a_hat, a_fir and every channel force [N]; written atomically. With `adapt_mass` also
+    `a_hat_adapted` and `mass_adapted_kg`, the mass estimated from the samples before each one."""
+    table, warnings = prediction_table(root, drive, adapt_mass=adapt_mass)
     write_text(out_csv, table.to_csv(index=False, float_format="%.6g", lineterminator="\n"))
     return len(table), warnings
 
 
-def prediction_table(run: LoadedRun, drive: Drive, with_index: bool = False) -> tuple:
+def prediction_table(root: str | Path | LoadedRun, drive: Drive, *, adapt_mass: bool = False,
+                     with_index: bool = False) -> tuple:
     """(table, warnings) of `predict`: one row per sample with a full history window; `with_index` adds the
     rows' sample indices in the prepared drive and its length: (table, warnings, ends, n)."""
+    run = _run(root, drive)
     prep, ends = _prepared(run, drive)
     warnings, flag = _gear_warnings(run, prep, ends)
     warnings += _target_warnings(run, drive)
     out = ev.outputs_at(run.model, prep, ends)
-    F = forces(out, run.spec.mass)
+    F = forces(out, ev.mass_at(run.model, prep, ends))
     gamma = ev.mass_factor_at(run.model, prep, ends)
     outside = _outside(run, prep, ends)
     warnings += _outside_warning(outside)
+    extra = {}
+    if adapt_mass:
+        from phvehicle.report.adaptation import adapted
+
+        use = (prep.drive.column("vel")[ends] >= run.min_speed_mps) & ~flag
+        trace = adapted(run, prep, ends, use)["proposed"]
+        extra = {"a_hat_adapted": trace.a_hat, "mass_adapted_kg": trace.mass_kg}
     table = pd.DataFrame({
         "time": prep.drive.frame["time"].to_numpy()[ends],
         "vel": prep.drive.column("vel")[ends],
         "acc_corrected": prep.acc_bar[ends],
-        "a_hat": out["a_hat"], "a_fir": out["a_fir"],
+        "a_hat": out["a_hat"], "a_fir": out["a_fir"], **extra,
+        **({"a_bb": ev.outputs_at(run.blackbox, prep, ends)["a_bb"]} if run.blackbox is not None else {}),
         **{f"F_{name}_N": f for name, f in F.channels.items()},
         **({"mass_factor": gamma} if np.any(gamma != 1.0) else {}),
         "flag_unfitted_gear": flag.astype(int),
@@ -139,6 +188,7 @@ def free_run_speed(run: LoadedRun, drive: Drive, v0: float | None = None) -> np.
     from its measured initial speed, the first from `v0` (its history held at v0); NaN outside."""
     from phvehicle.models.freerun import free_run
 
+    run = _run(run, drive)
     prep, ends = _prepared(run, drive)
     series = dict(prep.series())
     if v0 is not None:

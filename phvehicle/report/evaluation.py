@@ -8,7 +8,7 @@ import numpy as np
 
 from phvehicle.datasets.preprocessing import Prepared
 from phvehicle.datasets.windows import contiguous_runs
-from phvehicle.models.channels import inverse_mass_factor_at
+from phvehicle.models.channels import balance_factors_at
 from phvehicle.models.evaluate import graph_windows, run_graph
 from phvehicle.models.freerun import free_run
 from phvehicle.models.postprocess import diagnostics, forces
@@ -36,9 +36,16 @@ def longest_run(ends: np.ndarray) -> np.ndarray:
 
 
 def mass_factor_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> np.ndarray:
-    """gamma_m(G_k) at the window ends (eq. 18); ones for the paper's static mass."""
-    inv = inverse_mass_factor_at(vm.spec, prep.series(), ends)
+    """M_eff / m at the window ends: gamma_m(G_k) of eq. (18) at the nominal mass, 1 + (gamma_m - 1) M / m at a
+    declared trip mass m; ones for the paper's static mass."""
+    inv = balance_factors_at(vm.spec, prep.series(), ends)[1]
     return np.ones(len(ends)) if inv is None else 1.0 / inv
+
+
+def mass_at(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> float | np.ndarray:
+    """The mass m each window's forces are F_c = m a_c of: the declared trip mass, else the nominal M."""
+    r = balance_factors_at(vm.spec, prep.series(), ends)[0]
+    return vm.spec.mass if r is None else vm.spec.mass / r
 
 
 def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,
@@ -50,12 +57,12 @@ def port_diagnostics(vm: VehicleModel, prep: Prepared, ends: np.ndarray,
     grade = prep.grade[ends] if prep.grade is not None else None
     values = vm.parameter_values()
     gamma = mass_factor_at(vm, prep, ends)
-    whole = diagnostics(out, v[ends], grade, None, vm.spec.mass, prep.drive.dt, values, vm.params, gamma)
+    whole = diagnostics(out, v[ends], grade, None, mass_at(vm, prep, ends), prep.drive.dt, values, vm.params, gamma)
     run = longest_run(ends)
     idx = np.searchsorted(ends, run)
     sub = {k: np.asarray(a)[idx] for k, a in out.items()}
     alt = prep.altitude[run] if prep.altitude is not None else None
-    local = diagnostics(sub, v[run], grade[idx] if grade is not None else None, alt, vm.spec.mass,
+    local = diagnostics(sub, v[run], grade[idx] if grade is not None else None, alt, mass_at(vm, prep, run),
                         prep.drive.dt, values, vm.params, mass_factor_at(vm, prep, run))
     for key in ("storage_rate_vs_port_power_rms_W", "storage_rate_vs_port_power_corr", "energy"):
         whole[key] = local[key]
@@ -72,7 +79,7 @@ def truth_comparison(vm: VehicleModel, prep: Prepared, ends: np.ndarray, outputs
     if not truth and not any(c in frame.columns for c in true_forces.values()):
         return None
     M = vm.spec.mass
-    F = forces(outputs, M)
+    F = forces(outputs, mass_at(vm, prep, ends))
     out: dict[str, Any] = {"noise_std": truth.get("accel_noise_std_mps2")}
     floor = truth.get("floor") or {}
     if floor.get("floor_mps2"):  # what no model of the logged signals can predict (docs/simulator.md)
@@ -127,15 +134,18 @@ def road_load_coefficients(values: Mapping[str, np.ndarray], scales: Mapping[str
     return A, C
 
 
-def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
-    """Closed-loop speed RMSE over 10 s horizons and over the whole stretch (from the measured start)."""
+def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray, output: str = "a_hat",
+                    series: Mapping[str, np.ndarray] | None = None) -> tuple[dict[str, Any], np.ndarray]:
+    """Closed-loop speed RMSE over 10 s horizons and over the whole stretch (from the measured start), of the
+    graph output `output` (a_hat: the proposed model; a_fir: the structured FIR; a_bb of `models.blackbox`);
+    `series` replaces `prep.series()` (an adapted mass)."""
     dt = prep.drive.dt
-    series = prep.series()
+    series = prep.series() if series is None else series
     v = series["vel"][ends]
     if "vel" not in vm.windows:  # no channel reads the speed: the free run is the open-loop integral
         return {"horizon_s": HORIZON_S, "vel_rmse_horizon_mps": None, "vel_rmse_whole_mps": None,
                 "vel_final_error_whole_mps": None, "note": "the model does not read the speed"}, v.copy()
-    predict = _fast_predict(vm)
+    predict = _fast_predict(vm) if output == "a_hat" else (lambda w: run_graph(vm, w)[output])
     whole = free_run(vm, series, ends, dt, predict=predict)
     horizon = free_run(vm, series, ends, dt, horizon=int(round(HORIZON_S / dt)), predict=predict)
     return {
@@ -146,6 +156,15 @@ def freerun_metrics(vm: VehicleModel, prep: Prepared, ends: np.ndarray) -> tuple
         "picard_sweeps_max": max(whole.sweeps, horizon.sweeps),
         "picard_max_change_mps": max(whole.max_change, horizon.max_change),
     }, whole.v
+
+
+def freerun_models(vm: VehicleModel, blackbox: VehicleModel | None, prep: Prepared, ends: np.ndarray
+                   ) -> dict[str, dict[str, Any]]:
+    """`freerun_metrics` of the structured FIR and of the black box (when there is one) on the same stretch."""
+    out = {"structured_fir": freerun_metrics(vm, prep, ends, "a_fir")[0]}
+    if blackbox is not None:
+        out["blackbox"] = freerun_metrics(blackbox, prep, ends, "a_bb")[0]
+    return out
 
 
 def _fast_predict(vm: VehicleModel) -> Any:
