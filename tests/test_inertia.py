@@ -151,30 +151,27 @@ def track_csv(tmp_path_factory) -> Path:
     return Path(csv)
 
 
-def _stage1_val(drive, spec):
-    from phvehicle.models.evaluate import graph_windows, run_graph
-    from phvehicle.models.vehicle import build_vehicle
+def test_the_channels_input_carries_the_impulse_the_simulated_engine_gives_up(track_csv) -> None:
+    """Physics, not the fit: the simulated race car synchronises its engine (J_e = 0.06 kg m^2) through the
+    clutch at every shift, a wheel impulse eta (i/r) J_e (w_e - w_new) per engagement. With rho_g = rpm per m/s,
+    i_g / r = rho_g 2 pi / 60, so the impulse is eta J_e (2 pi / 60)^2 rho_1^2 u_k dt with the channel's input
+    u_k = (rpm_{k-1} / rho_g - v_k) (rho_g / rho_1)^2 / dt. Summed over the drive, the input derived from the
+    logged rpm (25 Hz, latency, quantisation) must give the simulator's net impulse within 15 %. (Whether the
+    fitted channel lowers the backbone's error is a model outcome: benchmarks/pinned_outcomes.py.)"""
     from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
 
-    cfg = TrainConfig(bootstrap_replicates=0)
-    s = pipeline._setup(drive, spec, cfg)
-    values, _ = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
-    vm = build_vehicle(s.spec, s.prep.scales, values, with_losses=False)
-    a_fir = run_graph(vm, graph_windows(vm, s.series, s.ends.val))["a_fir"]
-    return s, values, float(np.sqrt(np.mean((a_fir - s.series["acc"][s.ends.val]) ** 2)))
-
-
-def test_the_channel_lowers_the_race_cars_backbone_error_at_gear_changes(track_csv) -> None:
-    """The simulated race car synchronises its engine (J_e = 0.06 kg m^2) through the clutch at every shift:
-    with rpm logged the channel is on by default, its net impulse is positive, and the structured backbone's
-    validation error falls below that without it."""
-    drive = lambda: load_drive(track_csv, parse_column_map(TRACK + ",rpm=engine_speed(rpm)"))  # noqa: E731
-    s, values, with_it = _stage1_val(drive(), spec_from_dict({}).with_mass(780.0))
+    truth = json.loads((track_csv.parent / "truth.json").read_text())
+    drive = load_drive(track_csv, parse_column_map(TRACK + ",rpm=engine_speed(rpm)"))
+    s = pipeline._setup(drive, spec_from_dict({}).with_mass(780.0), TrainConfig(bootstrap_replicates=0))
     assert s.spec.inertia.enabled and np.count_nonzero(s.series[STEP_INPUT]) > 20
-    assert values["wi_net"][0] > 0.0
-    _, _, without = _stage1_val(drive(), spec_from_dict({"inertia": {"enabled": False}}).with_mass(780.0))
-    assert with_it < 0.97 * without, (with_it, without)
+    car = truth["car"]
+    rho_1 = max(car["gear_ratios"]) / car["tyre_radius_m"] * 60.0 / (2.0 * np.pi)
+    dt = 1.0 / truth["sample_rate_hz"]
+    predicted = (car["driveline_efficiency"] * car["engine_inertia_kgm2"] * (2.0 * np.pi / 60.0) ** 2 * rho_1**2
+                 * float(np.sum(s.series[STEP_INPUT])) * dt)
+    simulated = truth["effects"]["clutch_sync_impulse_Ns"]
+    assert simulated > 100.0 and abs(predicted / simulated - 1.0) < 0.15, (predicted, simulated)
 
 
 def test_inspect_counts_the_engagements_that_step_the_engine(track_csv, capsys) -> None:

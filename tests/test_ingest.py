@@ -400,11 +400,17 @@ def test_accelerometer_frame_is_detected_and_removed(sim30, kappa: float, decisi
     rms = lambda x: float(np.sqrt(np.mean(x ** 2)))  # noqa: E731
     floor = rms(prepare(sim_drive(sim30, 0.0), acc_frame="kinematic").acc_bar - true_acc)  # the sensor's own errors
     err = prep.acc_bar - true_acc
-    assert abs(err.mean()) < 0.01 and rms(err) < 1.05 * floor  # bias and gravity removed
-    if kappa:  # stating the wrong frame leaves gravity in the target: worse
+    gravity = 9.81 * sim30.frame["true_grade"].to_numpy()
+    # beside the sensor: what a kappa error of the detector's own bound leaves of g sin(theta), and what the
+    # removal adds, kappa g times the error of the grade estimated from the GNSS altitude
+    slack = np.hypot(max(2 * frame.kappa_se, 0.03) * rms(gravity - gravity.mean()),
+                     frame.kappa * 9.81 * rms(prep.grade - sim30.frame["true_grade"].to_numpy()))
+    assert abs(err.mean()) < 0.01 and rms(err) <= 1.01 * np.hypot(floor, slack)  # bias and gravity removed
+    if kappa:  # stating the wrong frame leaves kappa g sin(theta) in the target, independent of the sensor's errors
         wrong = prepare(sim_drive(sim30, kappa), acc_frame="kinematic")
         assert wrong.acc_frame.decision == "kinematic"
-        assert rms(wrong.acc_bar - true_acc) > 1.2 * floor
+        left = kappa * rms(gravity - gravity.mean())
+        assert rms(wrong.acc_bar - true_acc) == pytest.approx(np.hypot(floor, left), rel=0.1)
     forced = prepare(sim_drive(sim30, kappa), acc_frame="specific")
     assert forced.acc_frame.kappa == 1.0
 

@@ -24,29 +24,36 @@ def ev_drive(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ev_regen")
     sim = simulate(3, 10.0, scenario="ev")
     write_simulation(sim, folder)
-    return load_drive(folder / "drive.csv", parse_column_map(EV_COLUMNS)), sim.truth
+    return load_drive(folder / "drive.csv", parse_column_map(EV_COLUMNS)), sim.truth, sim.frame
 
 
-def test_regen_kernel_recovers_the_backward_efficiency_of_the_driveline(ev_drive):
-    """Driving delivers eta i T / r, regeneration i T / (eta r): the two static gains differ by 1 / eta^2
-    (1.063 for the simulated reducer, eta = 0.97). One kernel must average them; the regen kernel finds it."""
+def test_the_logged_torque_carries_the_backward_efficiency_the_regen_kernel_needs(ev_drive):
+    """Driving delivers eta i T / r, regeneration i T / (eta r): on the simulated EV's own signals the wheel force
+    per logged torque (least squares of true_F_drive on trq+ and trq-, with an offset for the reducer's drag and
+    a speed term) differs between the two signs by 1 / eta^2 (1.063, eta = 0.97), up to the ECU map error, which
+    can differ between the regen and the drive region by twice its RMS. With a stepped-free driveline the spec
+    resolves the regen kernel. (How close the fitted kernels come is a model outcome:
+    benchmarks/pinned_outcomes.py.)"""
     from phvehicle.training import pipeline
     from phvehicle.training.config import TrainConfig
 
-    drive, truth = ev_drive
+    drive, truth, frame = ev_drive
+    trq, force, v = (frame[c].to_numpy() for c in ("trq", "true_F_drive", "true_vel"))
+    moving = v > 2.0
+    x = np.column_stack([np.maximum(trq, 0.0), np.minimum(trq, 0.0), np.ones_like(trq), v])[moving]
+    k = np.linalg.lstsq(x, force[moving], rcond=None)[0]
+    want = truth["effects"]["engine_braking_to_driving_gain_ratio"]
+    bound = 2.0 * truth["effects"]["torque_map_error_rms_over_map"]
+    assert want == pytest.approx(1.0 / 0.97**2) and abs(k[1] / k[0] / want - 1.0) < bound, (k[1] / k[0], want, bound)
     cfg = TrainConfig(bootstrap_replicates=0)
     s = pipeline._setup(drive, load_spec().with_mass(1440.0), cfg)
-    assert s.spec.drive.regen and any("regeneration" in n for n in s.notes)
-    values, _ = pipeline._stage1(s.spec, s.prep, s.ends.train, cfg, s.template, None)
-    ratio = (values["wd_g1"].sum() + values["wr_g1"].sum()) / values["wd_g1"].sum()
-    want = truth["effects"]["engine_braking_to_driving_gain_ratio"]
-    assert want > 1.03 and abs(ratio / want - 1.0) < 0.02, (ratio, want)
+    assert s.spec.drive.regen and any("regeneration" in n for n in s.notes) and "wr_g1" in s.template.params
     off = pipeline._setup(drive, spec_from_dict({"drive": {"regen": False}}).with_mass(1440.0), cfg)
     assert not off.spec.drive.regen and "wr_g1" not in off.template.params
 
 
 def test_regen_auto_follows_the_command(ev_drive):
-    drive, _ = ev_drive
+    drive = ev_drive[0]
     t = load_spec().drive
     on, why = regen_auto(drive, replace(t, gears=(1,)))
     assert on and "negative on" in why

@@ -185,6 +185,28 @@ def test_energy_is_accounted_for(sims, scenario: str) -> None:
     assert f["true_F_road"].min() >= 0.0 and f["true_F_brake"].min() >= 0.0
 
 
+def test_rolling_resistance_follows_the_ambient_temperature_and_the_coastdown_reference(sims) -> None:
+    """UN GTR 15's correction f0(T) = f0(20 C) / (1 + 8.6e-3 (T - 20)) on the road cars (race slicks run at
+    their own temperature); the coast-down reference is the same car at 20 C and 1.189 kg/m^3."""
+    for name, s in sims.items():
+        t, car = s.truth, s.truth["car"]
+        factor = 1.0 if name == "track" else 1.0 / (1.0 + 8.6e-3 * (t["environment"]["ambient_C"] - 20.0))
+        assert car["rolling_coefficient"] == pytest.approx(car["rolling_coefficient_ref"] * factor)
+        assert t["effects"]["rolling_resistance_temperature_factor"] == pytest.approx(factor)
+        m, f0 = t["mass_kg"], car["rolling_coefficient"]
+        assert t["road_load_A_N"] == pytest.approx(m * G * f0 + car["spin_loss_N"])
+        ref = t["coastdown_reference"]
+        assert ref["f0_N"] == pytest.approx(m * G * car["rolling_coefficient_ref"] + car["spin_loss_N"])
+        assert ref["f1_N_per_mps"] == 0.0
+        f0r = car["rolling_coefficient_ref"]
+        assert ref["f2_N_per_mps2"] == pytest.approx(0.5 * 1.189 * (car["cda_m2"] + f0r * car["cla_m2"])
+                                                     + m * G * f0r * car["rolling_speed_coeff"])
+    cold = [simulate(seed, 1.0) for seed in range(6)]
+    temps = np.array([c.truth["environment"]["ambient_C"] for c in cold])
+    ratio = np.array([c.truth["road_load_A_N"] / c.truth["coastdown_reference"]["f0_N"] for c in cold])
+    assert np.all((ratio > 1.0) == (temps < 20.0))  # a cold day rolls harder
+
+
 def test_road_load_form(sims) -> None:
     for s in sims.values():
         f, a, c = s.frame, s.truth["road_load_A_N"], s.truth["road_load_C_N_per_mps2"]
@@ -237,7 +259,16 @@ def test_effect_sizes_are_in_their_documented_ranges(sims) -> None:
     e = sims["sedan"].truth["effects"]
     assert 2.0 <= e["shuffle_frequency_hz"] <= 4.2  # spectral peak of the shaft's deviation
     assert 0.0 < e["cornering_force_max_N"] < 150.0  # (M a_lat)^2 / C_alpha, a_lat <= 2.8 m/s^2
-    assert 5.0 < e["gearbox_drag_force_rms_N"] < 60.0  # 3 N m at 2000 rpm through the gear ratios
+    for name in ("sedan", "track"):  # 0.3-1 kW at 3000 rpm (Naunheimer et al.); +-3-5 % map error (Isermann)
+        ef = sims[name].truth["effects"]
+        assert 0.3 <= ef["gearbox_drag_kW_at_3000rpm"] <= 1.0
+        assert 0.03 <= ef["torque_map_error_rms_over_map"] <= 0.05
+        assert 0.01 < ef["torque_map_error_rms"] < 0.10  # measured where the car drove, not uniform over the map
+    assert 0.01 <= sims["ev"].truth["effects"]["torque_map_error_rms_over_map"] <= 0.02
+    # 0.3-1 kW at 3000 rpm is 1-3.2 N m; through the overall ratios (2.4-12.8) / r at 1000-3000 rpm
+    assert 1.0 < e["gearbox_drag_force_rms_N"] < 40.0
+    for name in ("sedan", "ev"):  # body pitch mode 1-1.5 Hz (Gillespie)
+        assert 1.0 <= sims[name].truth["sensors"]["pitch_hz"] <= 1.5
     assert 0.9 < e["brake_mu_factor_min"] <= e["brake_mu_factor_max"] < 1.2
     assert 0.5 < e["engine_torque_deviation_rms_Nm"] < 20.0  # turbo lag and rate limiter
     ev = sims["ev"].truth["effects"]
@@ -346,15 +377,46 @@ def test_can_quantisation(frame: pd.DataFrame) -> None:
 # ---- the truth floor and the noise estimate -----------------------------------------------------
 
 
-def test_floor_combines_noise_and_unobservable_forces(sims) -> None:
-    for s in sims.values():
+def test_floor_combines_noise_unobservable_forces_and_the_gnss_grade_error(sims) -> None:
+    for name, s in sims.items():
         fl = s.truth["floor"]
-        assert fl["floor_mps2"] == pytest.approx(np.hypot(fl["noise_rms_mps2"], fl["unobservable_rms_mps2"]))
+        assert fl["floor_mps2"] == pytest.approx(np.hypot(fl["noise_rms_mps2"], fl["unpredictable_rms_mps2"]))
         assert fl["noise_rms_mps2"] > 0.0 and fl["unobservable_rms_mps2"] > 0.0
+        # the two parts are independent draws: the sum's RMS is near the root sum of squares
+        both = np.hypot(fl["unobservable_rms_mps2"], fl["gnss_grade_error_rms_mps2"])
+        assert fl["unpredictable_rms_mps2"] == pytest.approx(both, rel=0.35)
+        if name == "track":  # no altitude channel: the whole grade is unobservable, an upper estimate
+            assert fl["gnss_grade_error_rms_mps2"] == 0.0 and "upper estimate" in fl["estimate"]
+        else:  # 1 Hz fixes of 0.3 m noise, wander and steps through a 150 m grade estimate: 0.01-0.05 m/s^2
+            assert 0.01 < fl["gnss_grade_error_rms_mps2"] < 0.05
     calm = simulate(SEED, MINUTES, off=["wind", "cornering", "tyre_warmup", "accessory", "bias_drift",
                                         "coloured_noise"]).truth["floor"]
     assert calm["unobservable_rms_mps2"] < 1e-9
-    assert calm["floor_mps2"] == pytest.approx(0.060, rel=0.05)  # the white noise alone
+    assert calm["unpredictable_rms_mps2"] == pytest.approx(calm["gnss_grade_error_rms_mps2"])
+    assert calm["noise_rms_mps2"] == pytest.approx(0.060, rel=0.05)  # the white noise alone
+
+
+def test_gnss_grade_error_is_the_altitude_sensors_share() -> None:
+    """With the GNSS error switched off (continuous altitude, only 0.3 m white noise and the wander) the grade
+    error shrinks, and an exact altitude gives none."""
+    from phvehicle.datasets.simulator.truth import gnss_grade_error
+
+    s = simulate(SEED, MINUTES)
+    exact = s.frame.assign(alt=s.frame["true_alt"])
+    assert np.max(np.abs(gnss_grade_error(exact, np.ones(len(exact))))) == 0.0
+    quiet = simulate(SEED, MINUTES, off=["gnss"]).truth["floor"]["gnss_grade_error_rms_mps2"]
+    assert quiet < s.truth["floor"]["gnss_grade_error_rms_mps2"]
+
+
+def test_seed_sets_are_disjoint_and_the_default_drive_is_development() -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import seeds
+
+    for scenario in ("sedan", "ev", "track"):
+        assert not set(seeds.DEV[scenario]) & set(seeds.REPORT[scenario]) and seeds.REPORT[scenario]
+    assert seeds.role("sedan", 7) == "dev" and seeds.role("sedan", seeds.REPORT["sedan"][0]) == "report"
 
 
 @pytest.mark.parametrize("scenario", ["sedan", "ev", "track"])
@@ -377,7 +439,8 @@ def test_fleet_layout_and_truth(tmp_path: Path) -> None:
             truth = json.loads((tmp_path / trip["truth"]).read_text())
             assert (tmp_path / trip["file"]).exists()
             assert truth["mass_kg"] == trip["mass_kg"] and truth["vehicle"] == veh["vehicle"]
-            assert truth["car"]["rolling_coefficient"] == veh["car"]["rolling_coefficient"]
+            assert truth["car"]["rolling_coefficient_ref"] == veh["car"]["rolling_coefficient_ref"]
+            assert "rolling_coefficient" not in veh["car"]  # at the trip's ambient temperature: a trip value
     v0, v1 = fleet["vehicles"]
     assert v0["car"]["brake_gain_N_per_bar"] != v1["car"]["brake_gain_N_per_bar"]
     assert v0["trips"][0]["payload_kg"] != v0["trips"][1]["payload_kg"]

@@ -205,7 +205,7 @@ def test_frozen_graph_equals_the_full_graph(stage2_setup):
     assert abs(fit_full - fit_frozen) < 1e-6 * fit_full
 
 
-def test_end_to_end_fit_on_a_short_drive(fitted_run):
+def test_end_to_end_fit_on_a_short_drive(fitted_run, short_drive_dir):
     """The full protocol on 8 minutes of driving: constraints, identities, the floor, no NaN. (Accuracy on the
     benchmark is measured and reported, never bounded here: docs/simulator.md.)"""
     m = json.loads((fitted_run / "metrics.json").read_text())
@@ -214,12 +214,14 @@ def test_end_to_end_fit_on_a_short_drive(fitted_run):
     for model, rmse in m["rmse_val"].items():
         assert m["rmse_ratios"]["floor"][model] == pytest.approx(rmse / floor)
         assert m["rmse_ratios"]["noise_truth"][model] == pytest.approx(rmse / m["truth"]["noise_std"])
-    assert 0.5 < m["noise_estimate"]["noise_std_mps2"] / m["truth"]["noise_std"] < 1.2
+    sensors = json.loads((short_drive_dir / "truth.json").read_text())["sensors"]
+    # the spectral estimate is of the white noise (its flat band above the dynamics), not of the drift
+    assert m["noise_estimate"]["noise_std_mps2"] == pytest.approx(sensors["accel_white_std_mps2"], rel=0.15)
     assert m["rmse_val"]["blackbox"] > 0
     d = m["diagnostics"]
     assert d["dissipativity_violations"] == 0 and d["power_identity_rms_error_W"] < 1e-2
     assert d["min_road_load_force_N"] >= 0 and d["max_clamp"] < 1e-9
-    assert abs(m["bias"]["b_star"] - m["bias"]["bias_true"]) < 0.01
+    assert abs(m["bias"]["b_star"] - m["bias"]["bias_true"]) < sensors["accel_bias_drift_std_mps2"]  # the drift's scale
     assert 1 <= m["selected_epoch"] <= 180
     assert m["free_run"]["vel_rmse_horizon_mps"] < 1.0
     flat = json.dumps(m)

@@ -155,6 +155,7 @@ def write_fleet(out_dir: str | Path, seed: int, minutes: float, scenario: str, v
             "trip": j, "file": f"{trip_folder(k, j)}/drive.csv", "truth": f"{trip_folder(k, j)}/truth.json",
             "seed_sequence": t["seed_sequence"], "mass_kg": t["mass_kg"], "payload_kg": t["payload_kg"],
             "road_load_A_N": t["road_load_A_N"], "road_load_C_N_per_mps2": t["road_load_C_N_per_mps2"],
+            "coastdown_reference": t["coastdown_reference"],
             "air_density_kgpm3": t["car"]["air_density_kgpm3"], "environment": t["environment"],
             "distance_km": t["distance_km"], "floor_mps2": t["floor"].get("floor_mps2"),
         })
@@ -167,7 +168,7 @@ def write_fleet(out_dir: str | Path, seed: int, minutes: float, scenario: str, v
 
 
 _TRIP_KEYS = ("mass_kg", "payload_kg", "air_density_kgpm3", "road_load_A_N", "road_load_C_N_per_mps2",
-              "tyre_warmup_excess", "tyre_warmup_time_s", "ac_W", "ac_period_s", "ac_duty")
+              "rolling_coefficient", "tyre_warmup_excess", "tyre_warmup_time_s", "ac_W", "ac_period_s", "ac_duty")
 
 
 def _vehicle_part(car: dict[str, Any]) -> dict[str, Any]:

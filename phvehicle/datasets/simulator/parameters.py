@@ -24,7 +24,7 @@ _DRIVE, _HALT, _STAND, _ENGAGE = 0, 1, 2, 3
 EFFECTS: tuple[str, ...] = (
     "payload", "wind", "cornering", "tyre_warmup", "accessory", "map_error", "turbo", "rate_limit",
     "efficiency_asymmetry", "gearbox_drag", "clutch_sync", "shuffle", "brake_fade", "pitch", "mount",
-    "bias_drift", "coloured_noise", "speed_scale", "latency", "gnss", "channel_filters",
+    "bias_drift", "coloured_noise", "speed_scale", "latency", "gnss", "channel_filters", "tyre_temperature",
 )
 
 
@@ -43,7 +43,7 @@ class Car:
     driveline_efficiency: float
     road_load_A_N: float  # coast-down truth: warm tyres, still air, straight road
     road_load_C_N_per_mps2: float
-    rolling_coefficient: float  # f0 of warm tyres
+    rolling_coefficient: float  # f0 of warm tyres at this trip's ambient temperature
     rolling_speed_coeff: float  # f_r(v) = f0 (1 + k v^2) [1/(m/s)^2]; part of C
     spin_loss_N: float  # constant wheel-side drag, part of A
     air_density_kgpm3: float
@@ -91,6 +91,7 @@ class Car:
     brake_fade_onset_C: float
     brake_heat_capacity_J_per_K: float  # discs + pads
     brake_cooling_s: float
+    rolling_coefficient_ref: float = 0.0  # f0 of warm tyres at UN GTR 15's 20 C (set per trip)
 
     def effective_mass(self) -> list[float]:
         """M_eff per gear, index 0 = neutral (engine decoupled), 1..n."""

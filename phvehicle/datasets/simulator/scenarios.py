@@ -17,6 +17,14 @@ from phvehicle.datasets.simulator.parameters import (
 
 SCENARIOS: tuple[str, ...] = ("sedan", "ev", "track")
 
+# Ranges with their sources in docs/simulator.md (effects table).
+PITCH_HZ = (1.0, 1.5)  # passenger-car body pitch mode (Gillespie 1992, ride chapter)
+MAP_ERROR_RMS = (0.03, 0.05)  # ECU torque-structure accuracy +-3-5 % (Isermann 2014)
+EV_MAP_ERROR_RMS = (0.01, 0.02)  # inverter torque estimate: no published figure found (both ends in the docs)
+GEARBOX_DRAG_KW_AT_3000 = (0.3, 1.0)  # no-load losses of a warm manual gearbox (Naunheimer et al. 2011)
+ROLLING_K0_PER_K = 8.6e-3  # UN GTR 15 (WLTP), Annex 4: rolling resistance's temperature correction
+REFERENCE_C, REFERENCE_RHO = 20.0, 1.189  # UN GTR 15 reference conditions: 20 C, 100 kPa, dry air
+
 
 @dataclass(frozen=True)
 class Vehicle:
@@ -58,10 +66,26 @@ def _shuffle(rng: np.random.Generator, n_gears: int, lo: tuple[float, float], hi
     return tuple(f1 * (fn / f1) ** (g / (n_gears - 1)) for g in range(n_gears))
 
 
-def _map_error(rng: np.random.Generator, scale: float) -> tuple[float, float, float, float]:
-    """ECU torque-estimate error coefficients: a few percent, varying with rpm and load."""
-    e = rng.normal(0.0, 1.0, 4) * np.array([1.0, 0.75, 0.75, 0.5]) * scale
+def map_error_rms(e: tuple[float, float, float, float]) -> float:
+    """RMS over the map (x uniform in [-1, 1], y in [-0.5, 0.5]) of e0 + e1 x + e2 y + e3 x y."""
+    return math.sqrt(e[0] ** 2 + e[1] ** 2 / 3.0 + e[2] ** 2 / 12.0 + e[3] ** 2 / 36.0)
+
+
+def _map_error(rng: np.random.Generator, rms: tuple[float, float]) -> tuple[float, float, float, float]:
+    """ECU torque-estimate error coefficients varying with rpm and load, scaled so that their RMS over the map
+    is drawn in `rms` (the published accuracy of the torque structure, docs/simulator.md)."""
+    e = rng.normal(0.0, 1.0, 4) * np.array([1.0, 0.75, 0.75, 0.5])
+    e *= _u(rng, *rms) / map_error_rms(tuple(e))
     return tuple(float(x) for x in e)
+
+
+def _gearbox_drag(rng: np.random.Generator, kw_at_3000: tuple[float, float],
+                  shape: tuple[float, float, float]) -> tuple[float, float, float]:
+    """T_spin = a + b n + c n^2 [N m] at the input speed n [rpm], of the given shape, scaled so that the drag
+    power at 3000 rpm is drawn in `kw_at_3000` (the published range of a warm manual gearbox)."""
+    t3000 = shape[0] + shape[1] * 3000.0 + shape[2] * 3000.0**2
+    k = _u(rng, *kw_at_3000) * 1e3 / (3000.0 * 2.0 * math.pi / 60.0) / t3000
+    return (shape[0] * k, shape[1] * k, shape[2] * k)
 
 
 def _accel_sensor(rng: np.random.Generator, off: frozenset[str], white: float, coloured: float,
@@ -123,8 +147,8 @@ def _sedan(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
                           4500.0, 5000.0),
         torque_curve_Nm=(140.0, 140.0, 170.0, 230.0, 290.0, 300.0, 300.0, 285.0, 255.0, 215.0, 160.0, 80.0),
         drag_torque_Nm=(10.0, 0.008), regen_torque_Nm=0.0, regen_fade_speed_mps=0.0,
-        torque_map_error=_map_error(rng, 0.02), throttle_gamma=(1.0, 0.0),
-        gearbox_drag_Nm=(0.5, 5e-4, 3.75e-7),
+        torque_map_error=_map_error(rng, MAP_ERROR_RMS), throttle_gamma=(1.0, 0.0),
+        gearbox_drag_Nm=_gearbox_drag(rng, GEARBOX_DRAG_KW_AT_3000, (0.5, 5e-4, 3.75e-7)),
         torque_rate_limits_Nm_per_s=(300.0, 500.0),
         na_torque_Nm=80.0,
         boost_lag_s=0.7, boost_lag_ref_rpm=1500.0, boost_lag_exponent=2.0, boost_lag_range_s=(0.15, 2.0),
@@ -138,7 +162,7 @@ def _sedan(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
     )
     sensors = Sensors(
         sample_rate_hz=20.0, accel_cutoff_hz=8.0, accel_specific_force=False,
-        **_accel_sensor(rng, off, 0.060, 0.030, (0.8, 1.5), (1.2, 1.8)),
+        **_accel_sensor(rng, off, 0.060, 0.030, (0.8, 1.5), PITCH_HZ),
         **_gnss(off, True), torque_quantum=0.5, brake_quantum=0.1,
         latency_s=_latencies(rng, ("vel", "trq", "brk", "gear", "acc"), off), truth_filter_sigma_s=0.04,
     )
@@ -172,7 +196,7 @@ def _ev(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
         brake_gain_N_per_bar=140.0 * _u(rng, 0.92, 1.08), idle_rpm=0.0, launch_rpm=0.0, max_rpm=11400.0,
         torque_curve_rpm=rpm, torque_curve_Nm=torque, drag_torque_Nm=(0.0, 0.0),
         regen_torque_Nm=87.0, regen_fade_speed_mps=15.0 / 3.6,
-        torque_map_error=_map_error(rng, 0.01), throttle_gamma=(1.0, 0.0),
+        torque_map_error=_map_error(rng, EV_MAP_ERROR_RMS), throttle_gamma=(1.0, 0.0),
         gearbox_drag_Nm=(0.2, 1e-4, 0.0),
         torque_rate_limits_Nm_per_s=(600.0, 1000.0),
         na_torque_Nm=1e9, boost_lag_s=0.7, boost_lag_ref_rpm=1500.0, boost_lag_exponent=2.0,
@@ -185,7 +209,7 @@ def _ev(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
     )
     sensors = Sensors(
         sample_rate_hz=10.0, accel_cutoff_hz=4.0, accel_specific_force=True,
-        **_accel_sensor(rng, off, 0.060, 0.030, (0.8, 1.5), (1.2, 1.8)),
+        **_accel_sensor(rng, off, 0.060, 0.030, (0.8, 1.5), PITCH_HZ),
         **_gnss(off, True), torque_quantum=0.5, brake_quantum=0.1,
         latency_s=_latencies(rng, ("vel", "trq", "acc"), off), truth_filter_sigma_s=0.08,
     )
@@ -220,8 +244,8 @@ def _track(rng: np.random.Generator, off: frozenset[str]) -> Vehicle:
         torque_curve_rpm=(0.0, 1500.0, 2000.0, 2500.0, 4500.0, 5500.0, 6500.0, 7000.0, 7200.0),
         torque_curve_Nm=(150.0, 150.0, 280.0, 400.0, 400.0, 380.0, 335.0, 290.0, 200.0),
         drag_torque_Nm=(15.0, 0.006), regen_torque_Nm=0.0, regen_fade_speed_mps=0.0,
-        torque_map_error=_map_error(rng, 0.02), throttle_gamma=(0.4, 0.6),
-        gearbox_drag_Nm=(0.5, 3e-4, 1.5e-7),
+        torque_map_error=_map_error(rng, MAP_ERROR_RMS), throttle_gamma=(0.4, 0.6),
+        gearbox_drag_Nm=_gearbox_drag(rng, GEARBOX_DRAG_KW_AT_3000, (0.5, 3e-4, 1.5e-7)),
         torque_rate_limits_Nm_per_s=(2000.0, 3000.0),
         na_torque_Nm=180.0,
         boost_lag_s=0.5, boost_lag_ref_rpm=3000.0, boost_lag_exponent=2.0, boost_lag_range_s=(0.1, 1.5),
@@ -321,11 +345,37 @@ def draw_trip(vehicle: Vehicle, rng: np.random.Generator, off: frozenset[str] = 
         ambient_C=ambient,
     )
     mass = car.nominal_mass_kg + payload
-    # rolling resistance acts on the weight plus the downforce (track); the speed terms belong to C
-    a_n = mass * G * car.rolling_coefficient + car.spin_loss_N
-    c_n = (0.5 * rho * (car.cda_m2 + car.rolling_coefficient * car.cla_m2)
-           + mass * G * car.rolling_coefficient * car.rolling_speed_coeff)
+    # race slicks run at their own operating temperature, not the ambient one: no correction on the track
+    cold = vehicle.scenario == "track" or switched_off("tyre_temperature", off)
+    f_r = car.rolling_coefficient if cold else rolling_at(car.rolling_coefficient, ambient)
+    a_n, c_n = road_load(car, mass, f_r, rho)
     trip = replace(car, mass_kg=mass, payload_kg=payload, air_density_kgpm3=rho, road_load_A_N=a_n,
-                   road_load_C_N_per_mps2=c_n, tyre_warmup_excess=warm, tyre_warmup_time_s=warm_time,
+                   road_load_C_N_per_mps2=c_n, rolling_coefficient=f_r, rolling_coefficient_ref=car.rolling_coefficient,
+                   tyre_warmup_excess=warm, tyre_warmup_time_s=warm_time,
                    ac_W=ac_w if ac_on else 0.0, ac_period_s=ac_period, ac_duty=ac_duty)
     return trip, env
+
+
+def rolling_at(f0_ref: float, ambient_C: float) -> float:
+    """Warm-tyre rolling resistance coefficient at the ambient temperature, from its value at 20 C.
+
+    UN GTR 15 (Annex 4) corrects a coast-down's f0 to 20 C by f0 (1 + K0 (T - 20)), K0 = 8.6e-3 /K (ISO 28580
+    uses the same form about 25 C, K_t = 0.008 for passenger tyres); inverted, a colder day rolls harder."""
+    return f0_ref / (1.0 + ROLLING_K0_PER_K * (ambient_C - REFERENCE_C))
+
+
+def road_load(car: Car, mass_kg: float, f_r: float, rho: float) -> tuple[float, float]:
+    """(A, C) of F_road = A + C v^2: rolling resistance on the weight plus the downforce (track) and the spin
+    loss; the tyres' speed term and the downforce's rolling resistance belong to C."""
+    a_n = mass_kg * G * f_r + car.spin_loss_N
+    c_n = 0.5 * rho * (car.cda_m2 + f_r * car.cla_m2) + mass_kg * G * f_r * car.rolling_speed_coeff
+    return a_n, c_n
+
+
+def coastdown_reference(car: Car) -> dict[str, float]:
+    """f0, f1, f2 [N, N/(m/s), N/(m/s)^2] that a UN GTR 15 coast-down of this car (its trip mass, warm tyres)
+    gives once corrected to the reference conditions (20 C, 1.189 kg/m^3, no wind): the simulated road load
+    has no term linear in v, so f1 = 0."""
+    f0, f2 = road_load(car, car.mass_kg, car.rolling_coefficient_ref, REFERENCE_RHO)
+    return {"f0_N": f0, "f1_N_per_mps": 0.0, "f2_N_per_mps2": f2, "reference_C": REFERENCE_C,
+            "reference_air_density_kgpm3": REFERENCE_RHO}

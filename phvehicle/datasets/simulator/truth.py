@@ -9,12 +9,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from phvehicle.datasets.preprocessing import distance_splits, road_coordinate
+from phvehicle.datasets.preprocessing import distance_splits, grade_profile, road_coordinate
 from phvehicle.datasets.simulator.parameters import G, INTERNAL_RATE_HZ, Car, Driver, Environment, Sensors
 from phvehicle.datasets.simulator.route import Route
+from phvehicle.datasets.simulator.scenarios import coastdown_reference, map_error_rms
 from phvehicle.datasets.simulator.sensors import Logged
 
 MOVING_MPS = 0.5  # the floor is measured on moving samples, as the models are evaluated
+GRADE_SMOOTHING_M = 150.0  # preprocessing.prepare's default smoothing of the altitude
 
 
 def _count_stops(v: np.ndarray, dt: float, min_s: float = 1.0) -> int:
@@ -58,6 +60,11 @@ def _dominant_hz(x: np.ndarray, rate: float, band: tuple[float, float]) -> float
     return float(f[sel][np.argmax(spec[sel])]) if sel.any() else 0.0
 
 
+def _drag_kw(coeffs: tuple[float, float, float], rpm: float) -> float:
+    a, b, c = coeffs
+    return (a + b * rpm + c * rpm * rpm) * rpm * 2.0 * np.pi / 60.0 / 1e3
+
+
 def effect_sizes(car: Car, sens: Sensors, hist: dict[str, np.ndarray], logged: Logged) -> dict[str, float]:
     """Each effect's size measured on the simulated signals (100 Hz histories and the logged frame)."""
     moving = hist["v"] > 0.0
@@ -77,10 +84,15 @@ def effect_sizes(car: Car, sens: Sensors, hist: dict[str, np.ndarray], logged: L
         "gearbox_drag_force_max_N": float(np.max(hist["F_spin"], initial=0.0)),
         "clutch_sync_force_max_N": float(np.max(np.abs(hist["F_sync"]), initial=0.0)),
         "clutch_sync_force_rms_N": _rms(hist["F_sync"][hist["F_sync"] != 0.0]),
+        "clutch_sync_impulse_Ns": float(np.sum(hist["F_sync"]) / rate),  # net, over the drive
         "shuffle_force_rms_N": _rms(hist["F_shuffle"][moving]),
         "shuffle_frequency_hz": _dominant_hz(hist["F_shuffle"][moving], rate, (1.0, 6.0)),
         "engine_braking_to_driving_gain_ratio": (1.0 / car.driveline_efficiency**2
                                                  if car.efficiency_asymmetric else 1.0),
+        "gearbox_drag_kW_at_3000rpm": _drag_kw(car.gearbox_drag_Nm, 3000.0),
+        "torque_map_error_rms_over_map": map_error_rms(car.torque_map_error),
+        "rolling_resistance_temperature_factor": (car.rolling_coefficient / car.rolling_coefficient_ref
+                                                  if car.rolling_coefficient_ref > 0.0 else 1.0),
     }
     braking = hist["F_brake"] > 50.0
     mu = hist["brake_mu"][braking & moving]
@@ -115,12 +127,29 @@ def _training_offset(frame: pd.DataFrame, logged: Logged, sens: Sensors) -> floa
     return sens.accel_bias_mps2 + G * float(np.sin(np.radians(sens.mount_pitch_deg))) + drift
 
 
-def floor(frame: pd.DataFrame, logged: Logged) -> dict[str, Any]:
-    """The truth floor of the validation segment: what no model of the logged signals can predict.
+def gnss_grade_error(frame: pd.DataFrame, mass_ratio: np.ndarray, smoothing_m: float = GRADE_SMOOTHING_M) -> np.ndarray:
+    """Acceleration error [m/s^2] that the altitude sensor causes in the grade force, g (h'_log - h'_true) M / M_eff:
+    the package's grade estimate (preprocessing.grade_profile, eq. 18's h'(s), at its default smoothing) from
+    the logged altitude minus the same estimate from the true altitude, both on the logged road coordinate.
+    The estimator's own smoothing bias is left out (a finer estimate could predict it)."""
+    if "alt" not in frame:
+        return np.zeros(len(frame))
+    dt = float(frame["time"].iloc[1] - frame["time"].iloc[0]) if len(frame) > 1 else 1.0
+    v = frame["vel"].to_numpy(dtype=np.float64)
+    s = road_coordinate(v, dt)
+    logged, _ = grade_profile(s, frame["alt"].to_numpy(dtype=np.float64), v, smoothing_m)
+    true, _ = grade_profile(s, frame["true_alt"].to_numpy(dtype=np.float64), v, smoothing_m)
+    return G * (true - logged) * mass_ratio
 
-    floor = sqrt(sigma_noise^2 + sigma_unobs^2), with sigma_noise the RMS of the accelerometer's random
-    error (white + coloured noise + bias drift) and sigma_unobs the RMS of the acceleration of forces that
-    no logged channel carries; both de-meaned over the segment (a constant is absorbed by the bias).
+
+def floor(frame: pd.DataFrame, logged: Logged, mass_ratio: np.ndarray | None = None) -> dict[str, Any]:
+    """The truth floor of the validation segment: what cannot be predicted from the logged signals.
+
+    floor = sqrt(sigma_noise^2 + sigma_unpred^2), with sigma_noise the RMS of the accelerometer's random
+    error (white + coloured noise + bias drift) and sigma_unpred the RMS of the acceleration of forces that
+    no logged channel carries plus the grade error the GNSS altitude causes (`gnss_grade_error`); all
+    de-meaned over the segment (a constant is absorbed by the bias). Without an altitude channel (the track)
+    the whole grade counts as unobservable although it repeats every lap: an upper estimate there.
     """
     dt = float(frame["time"].iloc[1] - frame["time"].iloc[0]) if len(frame) > 1 else 1.0
     s = road_coordinate(frame["vel"].to_numpy(dtype=np.float64), dt)
@@ -131,17 +160,26 @@ def floor(frame: pd.DataFrame, logged: Logged) -> dict[str, Any]:
     def dm_rms(x: np.ndarray) -> float:
         return _rms(x[val] - x[val].mean())
 
+    ratio = np.ones(len(frame)) if mass_ratio is None else mass_ratio
+    grade_err = gnss_grade_error(frame, ratio)
     noise, unobs = dm_rms(logged.acc_noise), dm_rms(logged.unobservable_mps2)
+    unpred = dm_rms(logged.unobservable_mps2 + grade_err)
+    has_alt = "alt" in frame
     return {
         "segment": "validation (the protocol's distance split), moving samples",
         "n_samples": int(val.sum()),
         "noise_rms_mps2": noise,
         "unobservable_rms_mps2": unobs,
-        "floor_mps2": float(np.hypot(noise, unobs)),
+        "gnss_grade_error_rms_mps2": dm_rms(grade_err),
+        "unpredictable_rms_mps2": unpred,
+        "floor_mps2": float(np.hypot(noise, unpred)),
         "unlogged_brake_rms_mps2": dm_rms(logged.unlogged_brake_mps2),
-        "definition": "floor = sqrt(noise^2 + unobservable^2): accelerometer noise + bias drift, and the "
-                      "acceleration of wind, cornering drag, tyre warm-up, A/C load (and grade without an "
-                      "altitude channel), each de-meaned over the segment",
+        "estimate": ("the GNSS grade error is that of the package's grade estimate at its default smoothing"
+                     if has_alt else "upper estimate: without an altitude channel the grade counts as "
+                     "unobservable, although it repeats every lap"),
+        "definition": "floor = sqrt(noise^2 + unpredictable^2): accelerometer noise + bias drift, and the "
+                      "acceleration of wind, cornering drag, tyre warm-up, A/C load, the grade error of the "
+                      "GNSS altitude (or the whole grade without an altitude channel), de-meaned over the segment",
     }
 
 
@@ -151,6 +189,7 @@ def make_truth(meta: dict[str, Any], car: Car, driver: Driver, env: Environment,
     dt = 1.0 / sens.sample_rate_hz
     m_eff = car.effective_mass()
     gear = frame["gear"].to_numpy() if "gear" in frame else np.ones(len(frame), dtype=np.int64)
+    m_eff_k = np.asarray(m_eff)[frame["true_gear"].to_numpy()]
     v = frame["true_vel"].to_numpy()
     dist = float(frame["true_s"].iloc[-1]) if len(frame) else 0.0
     reached = route.stops < dist
@@ -166,8 +205,11 @@ def make_truth(meta: dict[str, Any], car: Car, driver: Driver, env: Environment,
         "effective_mass_per_gear": {str(g): m_eff[g] for g in range(len(m_eff))},
         "road_load_A_N": car.road_load_A_N,
         "road_load_C_N_per_mps2": car.road_load_C_N_per_mps2,
-        "road_load_form": "F_road = A + C v^2 while rolling (warm tyres, still air, straight road); static "
-                          "reaction in [0, A] at standstill; wind, cornering drag and tyre warm-up are F_dist",
+        "road_load_form": "F_road = A + C v^2 while rolling (warm tyres at this trip's ambient temperature and "
+                          "air density, still air, straight road); static reaction in [0, A] at standstill; wind, "
+                          "cornering drag and tyre warm-up are F_dist",
+        # what a UN GTR 15 coast-down of this car gives, corrected to its reference conditions
+        "coastdown_reference": coastdown_reference(car),
         "gear_ratios": {str(g + 1): q for g, q in enumerate(car.gear_ratios)},
         "tyre_radius_m": car.tyre_radius_m,
         "g_mps2": G,
@@ -194,7 +236,7 @@ def make_truth(meta: dict[str, Any], car: Car, driver: Driver, env: Environment,
         "drive_force_consistency_max_N": logged.correction[0],
         "drive_force_consistency_rms_N": logged.correction[1],
         "effects": effects,
-        "floor": floor(frame, logged),
+        "floor": floor(frame, logged, car.mass_kg / m_eff_k),
         "filter": {"type": "gaussian FIR, zero phase (true_* columns only)", "sigma_s": sens.truth_filter_sigma_s},
         "sign_convention": "M_eff(gear) true_acc = true_F_drive - true_F_road - true_F_brake + true_F_grade "
                            "- true_F_dist",
