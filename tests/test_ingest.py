@@ -422,7 +422,12 @@ def test_bias_per_trip_never_integrates_across_files(sim30) -> None:
     extra = (0.03, -0.02, 0.05)
     drive = sim_drive(sim30, trips=3, biases=extra)
     prep = prepare(drive, split="files:1")
-    true = sim30.truth["accel_bias_mps2"]
+    # the truth's offset holds the bias drift's mean over the training segment; each trip's own offset holds the
+    # drift's mean over that trip instead (OU, 0.01 m/s^2, 900 s: the trips differ by up to about 0.005)
+    noise = sim30.hidden["acc_noise"]
+    bounds = np.linspace(0, len(noise), 4).astype(int)
+    base = sim30.truth["accel_bias_mps2"] - float(np.mean(noise[prep.splits.train]))
+    true = np.array([base + float(np.mean(noise[a:b])) for a, b in zip(bounds[:-1], bounds[1:])])
     got = [t.b_star for t in prep.trip_bias]
     np.testing.assert_allclose(got, np.asarray(extra) + true, atol=0.004)
     assert [t.basis for t in prep.trip_bias] == ["training", "training", "whole trip"]
