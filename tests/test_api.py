@@ -101,8 +101,8 @@ def test_predict_forces_simulate_and_reload(api_model, short_drive_dir, tmp_path
     loaded = VehicleModel.load(run)
     np.testing.assert_array_equal(loaded.predict(drive), a_hat)
     assert loaded.parameters_ == api_model.parameters_ and loaded.result_ is None
-    path = loaded.export(tmp_path / "exp", format="torch")
-    assert Path(path).is_file()
+    paths = loaded.export(tmp_path / "exp", format="torch")
+    assert [p.name for p in paths][1:] == ["blackbox.py"] and all(p.is_file() for p in paths)  # the black box beside it
     with pytest.raises(ValueError, match="inside the run folder"):
         loaded.export(run / "x", format="json")
 
