@@ -121,22 +121,27 @@ class VehicleModel:
         return resolve(self.preset, self.model, mass_kg=self.mass_kg, seed=self.seed, settings=overlay)
 
     def fit(self, data: DriveLike | Iterable[DriveLike], columns: Mapping[str, str] | str | None = None, *,
-            log: Callable[[str], None] | None = None, progress: Any = None, label: str | None = None,
-            parallel: bool = True, t_start: float | None = None) -> "VehicleModel":
+            out: str | Path | None = None, force: bool = False, log: Callable[[str], None] | None = None,
+            progress: Any = None, label: str | None = None, parallel: bool = True, t_start: float | None = None,
+            before_publish: Callable[[Any, dict[str, Any]], None] | None = None) -> "VehicleModel":
         """Identify the vehicle from `data` (section 4): stage 1 (eq. 40-42), epoch selection and the final
-        residual (eq. 43-46), the black box, evaluation on the validation segment; returns self."""
+        residual (eq. 43-46), the black box, evaluation on the validation segment; returns self.
+
+        The run folder is staged and published atomically at `out` (refused before any work if it exists and
+        not `force`), or in a private folder that `save` publishes later."""
         from phvehicle.report.fitrun import fit_into_run
 
         resolved = self.resolve()
         drive = as_drive(data, columns)
         say = log if log is not None else (_stderr if self.verbose else None)
-        work = tempfile.mkdtemp(prefix="phvehicle-fit-")
-        self._cleanup = weakref.finalize(self, shutil.rmtree, work, True)
-        folder = Path(work) / "run"
-        result, metrics = fit_into_run(drive, resolved.spec, resolved.spec_path, resolved.config, folder,
+        if out is None:
+            work = tempfile.mkdtemp(prefix="phvehicle-fit-")
+            self._cleanup = weakref.finalize(self, shutil.rmtree, work, True)
+        folder = Path(out) if out is not None else Path(work) / "run"
+        result, metrics = fit_into_run(drive, resolved.spec, resolved.spec_path, resolved.config, folder, force=force,
                                        file_label=label, blackbox=resolved.protocol.blackbox, parallel=parallel,
                                        log=say, progress=progress, t_start=t_start, preset=resolved.preset,
-                                       protocol=resolved.protocol)
+                                       protocol=resolved.protocol, before_publish=before_publish)
         self._set_fitted(folder, metrics)
         self.result_ = result
         return self

@@ -202,8 +202,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     progress = _Progress(args.quiet, {"select": cfg.max_epochs, "blackbox": cfg.blackbox_epochs,
                                       "stage1-gradient": cfg.gradient_epochs})
     label = None if args.data is not None else "embedded synthetic benchmark (seed 7, 50 min)"
-    model.fit(drive, log=progress.log, progress=progress.epoch, label=label, t_start=t_start)
-    model.save(out, force=args.force)
+    model.fit(drive, out=out, force=args.force, log=progress.log, progress=progress.epoch, label=label, t_start=t_start)
     metrics = model.metrics_
     r = metrics["rmse_val"]
     progress.log(f"done in {metrics['timings_s']['total']:.1f} s: validation RMSE proposed {r['proposed']:.4f}, "

@@ -301,7 +301,7 @@ def test_fit_without_brake_channel_leaves_out_the_released_windows(tmp_path):
     ev = mask["evidence"]  # the unmasked fit found braking at the floor: most rejected decelerations are there
     assert ev["braking"] and ev["rate_ratio"] > ev["excess"] and ev["p_value"] < 1e-3
     assert ev["floor_windows"] == mask["masked"] and ev["floor_windows"] + ev["drive_windows"] == rob["windows"]
-    with pytest.raises(ValueError, match="--brake-mask 'always'"):
+    with pytest.raises(ValueError, match="brake_mask 'always'"):
         TrainConfig(brake_mask="always")
 
 

@@ -262,7 +262,7 @@ def test_fit_a_manifest_with_trip_masses_end_to_end(short_drive_dir, tmp_path):
                  "--set", "split=files:1"]) == 0
     from phvehicle.models.spec import load_spec
 
-    assert load_spec(out / "model" / "spec.toml").vehicle.trip_mass
+    assert load_spec(out / "model" / "resolved.toml").vehicle.trip_mass
     m = json.loads((out / "metrics.json").read_text())
     d = m["diagnostics"]
     assert d["dissipativity_violations"] == 0 and d["power_identity_rms_error_W"] < 1e-6 * d["port_power_rms_W"]

@@ -117,15 +117,18 @@ def _identify(job: VehicleJob, t0: float, c0: float) -> dict[str, Any]:
     children = job.children
     if children is None:
         children = not multiprocessing.current_process().daemon
-    model.fit(drive, parallel=children, t_start=t0)
-    trips = trip_rows(model.result_, ranges, v.name)
-    row = vehicle_row(v.name, trips, model.metrics_)
-    row["in_fit_children"] = bool(children)
-    row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
-    out: dict[str, Any] = clean({"row": row, "trips": trips, "fingerprint": job.fingerprint})
-    # the rows before the run folder: a worker lost in between leaves no published run, so a retry refits
-    write_text_atomic(rows_file(job.out, v.name), json.dumps(out, allow_nan=False) + "\n")
-    model.save(run_folder(job.out, v.name), force=job.force)
+    out: dict[str, Any] = {}
+
+    def rows(result: Any, metrics: dict[str, Any]) -> None:  # inside the staging step: rows and run appear together
+        trips = trip_rows(result, ranges, v.name)
+        row = vehicle_row(v.name, trips, metrics)
+        row["in_fit_children"] = bool(children)
+        row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+        out.update(clean({"row": row, "trips": trips, "fingerprint": job.fingerprint}))
+        write_text_atomic(rows_file(job.out, v.name), json.dumps(out, allow_nan=False) + "\n")
+
+    model.fit(drive, out=run_folder(job.out, v.name), force=job.force, parallel=children, t_start=t0,
+              before_publish=rows)
     out["row"]["task_seconds"] = time.perf_counter() - t0
     out["row"]["task_cpu_seconds"] = time.process_time() - c0  # the worker process's CPU: load-independent
     return out

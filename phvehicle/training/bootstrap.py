@@ -186,7 +186,8 @@ def trip_multiplicities(cell_trip: np.ndarray, replicates: int, seed: int) -> np
 
 def weighted_thetas(pieces: Pieces, mult: np.ndarray, lam: float, shifts: np.ndarray | None = None,
                     chunk: int = 25) -> np.ndarray:
-    """theta of each row of cell multiplicities `mult` (replicates x cells): eq. (41) on the cell sums."""
+    """theta of each row of cell multiplicities `mult` (replicates x cells): eq. (41) on the cell sums; NaN for a
+    replicate that draws no cell (possible for a subset of a short drive, e.g. one speed half)."""
     n_rep, n_cells = mult.shape
     p = pieces.rhs.shape[1]
     gram_flat = pieces.gram.reshape(n_cells, p * p)
@@ -200,7 +201,8 @@ def weighted_thetas(pieces: Pieces, mult: np.ndarray, lam: float, shifts: np.nda
             rhs -= (m * shifts[lo:lo + chunk]) @ pieces.colsum
         n = m @ pieces.count
         for i in range(len(m)):
-            out[lo + i] = solve_normal(grams[i] / n[i] + eye, rhs[i] / n[i], pieces.lo, pieces.hi)
+            out[lo + i] = (solve_normal(grams[i] / n[i] + eye, rhs[i] / n[i], pieces.lo, pieces.hi) if n[i] > 0
+                           else np.nan)
     return out
 
 

@@ -45,8 +45,12 @@ class Interval:
 
 def interval(value: float, samples: np.ndarray, unit: str, bound: float | None = None,
              level: float = LEVEL) -> Interval:
-    """Percentile interval and standard error of `value` from bootstrap `samples` (the fleet reuses it)."""
+    """Percentile interval and standard error of `value` from bootstrap `samples` (the fleet reuses it); replicates
+    without an estimate (NaN: they drew none of a subset's cells) are left out, and fewer than 2 give NaN."""
     x = np.asarray(samples, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if x.size < 2:
+        return Interval(float(value), float("nan"), float("nan"), float("nan"), unit, bound)
     q = 50.0 * (1.0 - level)
     lo, hi = np.percentile(x, [q, 100.0 - q])
     return Interval(float(value), float(np.std(x, ddof=1)), float(lo), float(hi), unit, bound)
