@@ -27,7 +27,7 @@ from phvehicle.fleet.run import run_fleet
 from phvehicle.api import VehicleModel
 
 PAYLOADS = {"car_a": [0.0, 150.0], "car_b": [0.0, 80.0], "car_c": [120.0, 0.0]}
-SETTINGS = {"epochs": 12, "bootstrap": 20}  # `--set epochs=12 --set bootstrap=20`: a short stage 2
+SETTINGS = {"epochs": 12, "bootstrap": 20, "residual_lr": "paper"}  # a short stage 2 at the paper's rate, as before the `best` preset
 PAYLOAD_TOLERANCE_KG = 50.0  # the target on a ~1500 kg car
 
 
